@@ -1,0 +1,398 @@
+"""Independent verification of multi-car trajectories (no CasADi, no NLP code: numpy and scipy only).
+
+Input: the scenario, per-car sampled arrays (:class:`cr_opt.result.CarTrajectory`, rear-axle pose, all on
+grids starting at t = 0) and ``d_min``. The checks:
+
+* **sampling** - the arrays must be at least 20 samples per RL step (``dt <= Ts / 20``), else the distance
+  checks between samples would be meaningless; a coarser input fails with a message that says so.
+* **clearance** - exact signed polygon distances (:mod:`cr_opt.geometry`) car-obstacle at every sample, and
+  car-car at every common time under the ``stay`` / ``leave`` rules of ``shared/formats.md``: after its last
+  sample a ``stay`` car remains at its last pose until the last car's end; a ``leave`` car is gone. Passing
+  needs ``clearance >= d_min - clearance_tol`` (1e-3).
+* **bounds** - v, delta, a, omega and the rear-axle box, within ``bound_tol`` (1e-6).
+* **dynamics** - the inputs (a, omega) are held per sample (zero-order hold by default, first-order hold as
+  an option), v and delta are their exact integrals, and the kinematic bicycle
+  ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
+  ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
+  given rear-axle positions is the drift; it must stay under ``drift_tol`` (0.1 m).
+* **goals** - every car ends with its rear axle in the back cell of its goal, its front axle in the front
+  cell, its heading within ``heading_tol`` of the goal heading, and |v|, |delta| under their tolerances.
+
+:func:`verify` returns a JSON-ready dict with the ``cr-trajectories/1`` keys ``passed``,
+``min_clearance_static``, ``min_clearance_vehicles``, ``max_drift``, ``bounds_ok``, ``goals_ok``, and
+``details`` (where and when the worst clearances occur, which bounds failed, per-car numbers). Between
+samples a body point moves at most ``details.sample_motion_bound`` metres, which bounds how much a
+clearance can dip between two samples.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from cr_opt.geometry import body_polygons, body_radius, front_axle, polygon_distances
+from cr_opt.result import SIGNALS, CarTrajectory
+from cr_opt.scenario import Scenario
+
+SAMPLES_PER_STEP = 20
+HOLDS = ("zoh", "foh")
+DEFAULTS = dict(clearance_tol=1e-3, bound_tol=1e-6, drift_tol=0.1, heading_tol=math.pi / 10,
+                goal_v_tol=0.05, goal_delta_tol=0.05, hold="zoh")
+
+
+class VerifyInputError(ValueError):
+    """The arrays cannot be verified at all (ragged, non-finite, not starting at t = 0, unknown car)."""
+
+
+def _r(x: float | None, nd: int = 6) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+def _check_arrays(scenario: Scenario, trajs: Mapping[int, CarTrajectory]) -> None:
+    ids = {v.id for v in scenario.vehicles}
+    if not trajs:
+        raise VerifyInputError("no trajectories to verify")
+    for vid, tr in trajs.items():
+        if vid not in ids:
+            raise VerifyInputError(f"car {vid}: not a car of scenario {scenario.name} (ids {sorted(ids)})")
+        n = len(tr.t)
+        if n < 2:
+            raise VerifyInputError(f"car {vid}: needs at least 2 samples, got {n}")
+        for k in ("t",) + SIGNALS:
+            arr = np.asarray(getattr(tr, k))
+            if arr.shape != (n,):
+                raise VerifyInputError(f"car {vid}: {k} has shape {arr.shape}, t has ({n},)")
+            if not np.all(np.isfinite(arr)):
+                raise VerifyInputError(f"car {vid}: {k} holds NaN or infinite values")
+        if abs(tr.t[0]) > 1e-9:
+            raise VerifyInputError(f"car {vid}: t must start at 0, starts at {tr.t[0]}")
+        if np.any(np.diff(tr.t) <= 0):
+            raise VerifyInputError(f"car {vid}: t is not strictly increasing")
+
+
+# ------------------------------------------------------------------------------------------------------
+# clearance
+# ------------------------------------------------------------------------------------------------------
+def _intervals(t: np.ndarray, bad: np.ndarray, d: np.ndarray) -> list[dict[str, float]]:
+    """Contiguous runs of ``bad`` samples as [{t_from, t_to, worst, t_worst}]."""
+    out = []
+    idx = np.flatnonzero(bad)
+    if idx.size == 0:
+        return out
+    splits = np.flatnonzero(np.diff(idx) > 1) + 1
+    for run in np.split(idx, splits):
+        k = run[np.argmin(d[run])]
+        out.append({"t_from": _r(t[run[0]], 4), "t_to": _r(t[run[-1]], 4), "worst": _r(d[k]),
+                    "t_worst": _r(t[k], 4)})
+    return out
+
+
+def static_clearance(scenario: Scenario, trajs: Mapping[int, CarTrajectory], threshold: float):
+    """Car-obstacle distances at every sample. Returns (worst dict, per-car minimum, violations)."""
+    worst: dict[str, Any] = {"value": math.inf}
+    per_car: dict[int, float] = {}
+    violations: list[dict[str, Any]] = []
+    obstacles = [np.asarray(p, float) for p in scenario.obstacles]
+    for vid, tr in trajs.items():
+        bodies = body_polygons(scenario.vehicle, tr.x, tr.y, tr.psi)
+        car_min = math.inf
+        for m, poly in enumerate(obstacles):
+            d = polygon_distances(bodies, poly)
+            k = int(np.argmin(d))
+            car_min = min(car_min, float(d[k]))
+            if d[k] < worst["value"]:
+                worst = {"value": float(d[k]), "vehicle": vid, "obstacle": m, "t": float(tr.t[k]),
+                         "pose": [float(tr.x[k]), float(tr.y[k]), float(tr.psi[k])]}
+            for iv in _intervals(tr.t, d < threshold, d):
+                violations.append({"vehicle": vid, "obstacle": m, **iv})
+        per_car[vid] = car_min
+    return worst, per_car, violations
+
+
+def _pose_at(tr: CarTrajectory, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    psi = np.unwrap(tr.psi)
+    tc = np.minimum(t, tr.t[-1])  # past the end: the last pose (only used where the car is present)
+    return np.interp(tc, tr.t, tr.x), np.interp(tc, tr.t, tr.y), np.interp(tc, tr.t, psi)
+
+
+def vehicle_clearance(scenario: Scenario, trajs: Mapping[int, CarTrajectory], threshold: float):
+    """Car-car distances at common times under the stay/leave rules. Returns (worst, per-pair, violations)."""
+    marks = {v.id: v.on_arrival for v in scenario.vehicles}
+    ids = sorted(trajs)
+    t_all = np.unique(np.concatenate([trajs[i].t for i in ids]))
+    t_all = t_all[np.concatenate([[True], np.diff(t_all) > 1e-9])]
+    worst: dict[str, Any] = {"value": math.inf}
+    pairs: dict[str, float] = {}
+    violations: list[dict[str, Any]] = []
+    eps = 1e-9
+    for a_i, i in enumerate(ids):
+        for j in ids[a_i + 1:]:
+            ti, tj = trajs[i], trajs[j]
+            present = ((t_all <= ti.t[-1] + eps) | (marks[i] == "stay")) & \
+                      ((t_all <= tj.t[-1] + eps) | (marks[j] == "stay"))
+            t = t_all[present]
+            if t.size == 0:
+                continue
+            Bi = body_polygons(scenario.vehicle, *_pose_at(ti, t))
+            Bj = body_polygons(scenario.vehicle, *_pose_at(tj, t))
+            d = polygon_distances(Bi, Bj)
+            k = int(np.argmin(d))
+            pairs[f"{i}-{j}"] = float(d[k])
+            if d[k] < worst["value"]:
+                worst = {"value": float(d[k]), "pair": [i, j], "t": float(t[k]),
+                         "after_end": [bool(t[k] > ti.t[-1] + eps), bool(t[k] > tj.t[-1] + eps)]}
+            for iv in _intervals(t, d < threshold, d):
+                violations.append({"pair": [i, j], **iv})
+    return worst, pairs, violations
+
+
+# ------------------------------------------------------------------------------------------------------
+# bounds
+# ------------------------------------------------------------------------------------------------------
+def check_bounds(scenario: Scenario, trajs: Mapping[int, CarTrajectory], tol: float):
+    """Per car and signal: the range reached, the limit, and whether it holds within ``tol``."""
+    p = scenario.vehicle
+    limits = {"v": p.v, "delta": p.delta, "a": p.a, "omega": p.omega,
+              "x": scenario.bounds["x"], "y": scenario.bounds["y"]}
+    per_car: dict[int, dict[str, Any]] = {}
+    failed: list[dict[str, Any]] = []
+    for vid, tr in trajs.items():
+        rows = {}
+        for name, (lo, hi) in limits.items():
+            arr = np.asarray(getattr(tr, name))
+            excess = np.maximum(lo - arr, arr - hi)
+            k = int(np.argmax(excess))
+            ok = bool(excess[k] <= tol)
+            rows[name] = {"min": _r(arr.min()), "max": _r(arr.max()), "limit": [lo, hi], "ok": ok}
+            if not ok:
+                failed.append({"vehicle": vid, "signal": name, "value": _r(arr[k]), "limit": [lo, hi],
+                               "excess": _r(excess[k], 9), "t": _r(tr.t[k], 4)})
+        per_car[vid] = rows
+    return per_car, failed
+
+
+# ------------------------------------------------------------------------------------------------------
+# dynamics
+# ------------------------------------------------------------------------------------------------------
+def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", rtol: float = 1e-9,
+                     atol: float = 1e-10) -> dict[str, np.ndarray]:
+    """Re-simulate a car from its first sample with its own inputs.
+
+    The inputs a, omega are held per sample interval: ``zoh`` keeps the value of the sample at the interval's
+    start, ``foh`` interpolates linearly between samples. Then v and delta are exact (polynomial) integrals
+    of the held inputs, and (x, y, psi) are integrated by ``solve_ivp`` (DOP853) through the bicycle model.
+    Returns the simulated arrays x, y, psi, v, delta at the sample times.
+    """
+    if hold not in HOLDS:
+        raise ValueError(f"unknown hold {hold!r}: use one of {HOLDS}")
+    t = np.asarray(tr.t, float)
+    a, w = np.asarray(tr.a, float), np.asarray(tr.omega, float)
+    h = np.diff(t)
+    if hold == "zoh":
+        dv = a[:-1] * h
+        dd = w[:-1] * h
+    else:
+        dv = 0.5 * (a[:-1] + a[1:]) * h
+        dd = 0.5 * (w[:-1] + w[1:]) * h
+    V = float(tr.v[0]) + np.concatenate([[0.0], np.cumsum(dv)])
+    D = float(tr.delta[0]) + np.concatenate([[0.0], np.cumsum(dd)])
+    n = len(t)
+
+    def held(s: float) -> tuple[float, float]:
+        k = min(max(int(np.searchsorted(t, s, side="right")) - 1, 0), n - 2)
+        tau = s - t[k]
+        if hold == "zoh":
+            return V[k] + a[k] * tau, D[k] + w[k] * tau
+        ca, cw = (a[k + 1] - a[k]) / h[k], (w[k + 1] - w[k]) / h[k]
+        return V[k] + a[k] * tau + 0.5 * ca * tau * tau, D[k] + w[k] * tau + 0.5 * cw * tau * tau
+
+    def rhs(s: float, z: np.ndarray) -> list[float]:
+        v, d = held(s)
+        return [v * math.cos(z[2]), v * math.sin(z[2]), v * math.tan(d) / wheelbase]
+
+    sol = solve_ivp(rhs, (t[0], t[-1]), [tr.x[0], tr.y[0], tr.psi[0]], method="DOP853", t_eval=t,
+                    rtol=rtol, atol=atol, max_step=float(np.max(h)) * 4)
+    if not sol.success or sol.y.shape[1] != n:
+        raise RuntimeError(f"car {tr.id}: the ODE solver failed: {sol.message}")
+    return {"x": sol.y[0], "y": sol.y[1], "psi": sol.y[2], "v": V, "delta": D}
+
+
+def check_dynamics(scenario: Scenario, trajs: Mapping[int, CarTrajectory], hold: str):
+    per_car: dict[int, dict[str, Any]] = {}
+    for vid, tr in trajs.items():
+        sim = integrate_inputs(tr, scenario.vehicle.wheelbase, hold=hold)
+        pos = np.hypot(sim["x"] - tr.x, sim["y"] - tr.y)
+        k = int(np.argmax(pos))
+        per_car[vid] = {"max_drift": float(pos[k]), "t": _r(tr.t[k], 4),
+                        "max_heading_drift": _r(np.max(np.abs(sim["psi"] - np.unwrap(tr.psi)))),
+                        "max_v_drift": _r(np.max(np.abs(sim["v"] - tr.v))),
+                        "max_delta_drift": _r(np.max(np.abs(sim["delta"] - tr.delta)))}
+    return per_car
+
+
+# ------------------------------------------------------------------------------------------------------
+# goals
+# ------------------------------------------------------------------------------------------------------
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def check_goals(scenario: Scenario, trajs: Mapping[int, CarTrajectory], *, heading_tol: float,
+                v_tol: float, delta_tol: float, tol: float = 1e-6) -> dict[int, dict[str, Any]]:
+    """Whether each car ends with its axles in its goal cells, aligned and at rest."""
+    L = scenario.cell_size
+    out: dict[int, dict[str, Any]] = {}
+    cars = {v.id: v for v in scenario.vehicles}
+    for vid, tr in trajs.items():
+        goal = cars[vid].goal
+        x, y, psi = float(tr.x[-1]), float(tr.y[-1]), float(tr.psi[-1])
+        fx, fy = (float(q) for q in front_axle(scenario.vehicle, x, y, psi))
+
+        def inside(px: float, py: float, cell: tuple[int, int]) -> bool:
+            return (cell[0] * L - tol <= px <= (cell[0] + 1) * L + tol
+                    and cell[1] * L - tol <= py <= (cell[1] + 1) * L + tol)
+
+        _, _, goal_psi = scenario.nominal_pose(goal)
+        herr = abs(_wrap(psi - goal_psi))
+        row = {"rear_in_back_cell": inside(x, y, goal.back),
+               "front_in_front_cell": inside(fx, fy, goal.front),
+               "heading_error": _r(herr), "heading_ok": herr <= heading_tol,
+               "v_end": _r(tr.v[-1]), "delta_end": _r(tr.delta[-1]),
+               "at_rest": abs(float(tr.v[-1])) <= v_tol and abs(float(tr.delta[-1])) <= delta_tol,
+               "end_pose": [_r(x), _r(y), _r(psi)], "end_time": _r(tr.t[-1], 4)}
+        row["ok"] = bool(row["rear_in_back_cell"] and row["front_in_front_cell"] and row["heading_ok"]
+                         and row["at_rest"])
+        out[vid] = row
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------
+# the report
+# ------------------------------------------------------------------------------------------------------
+def _as_mapping(trajs: Mapping[int, CarTrajectory] | Iterable[CarTrajectory]) -> dict[int, CarTrajectory]:
+    if isinstance(trajs, Mapping):
+        return {int(k): v for k, v in trajs.items()}
+    return {tr.id: tr for tr in trajs}
+
+
+def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Iterable[CarTrajectory],
+           d_min: float = 0.05, Ts: float | None = None, **options: Any) -> dict[str, Any]:
+    """Verify trajectories; returns the report (see the module docstring). Options: see ``DEFAULTS``."""
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise TypeError(f"verify: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    opt = {**DEFAULTS, **options}
+    trajs = _as_mapping(trajectories)
+    _check_arrays(scenario, trajs)
+    problems: list[str] = []
+
+    max_dt = max(float(np.max(np.diff(tr.t))) for tr in trajs.values())
+    sampling_ok = True
+    if Ts is None:
+        problems.append("Ts not given: the sampling density (>= 20 samples per RL step) was not checked")
+    elif max_dt > Ts / SAMPLES_PER_STEP + 1e-9:
+        sampling_ok = False
+        problems.append(f"sampling too coarse: largest step {max_dt:.4g} s > Ts/{SAMPLES_PER_STEP} = "
+                        f"{Ts / SAMPLES_PER_STEP:.4g} s (resample the trajectories finer, e.g. dt = "
+                        f"{Ts / SAMPLES_PER_STEP:.3g})")
+    threshold = d_min - opt["clearance_tol"]
+
+    s_worst, s_per_car, s_viol = static_clearance(scenario, trajs, threshold)
+    v_worst, v_pairs, v_viol = vehicle_clearance(scenario, trajs, threshold)
+    b_per_car, b_failed = check_bounds(scenario, trajs, opt["bound_tol"])
+    dyn = check_dynamics(scenario, trajs, opt["hold"])
+    goals = check_goals(scenario, trajs, heading_tol=opt["heading_tol"], v_tol=opt["goal_v_tol"],
+                        delta_tol=opt["goal_delta_tol"], tol=opt["bound_tol"])
+    missing = sorted({v.id for v in scenario.vehicles} - set(trajs))
+    if missing:
+        problems.append(f"no trajectory for car(s) {missing}")
+
+    min_static = s_worst["value"]
+    min_vehicles = v_worst["value"] if v_pairs else None
+    max_drift = max(d["max_drift"] for d in dyn.values())
+    static_ok = min_static >= threshold
+    vehicles_ok = min_vehicles is None or min_vehicles >= threshold
+    bounds_ok = not b_failed
+    drift_ok = max_drift < opt["drift_tol"]
+    goals_ok = all(g["ok"] for g in goals.values()) and not missing
+    if not static_ok:
+        problems.append(f"car {s_worst['vehicle']} comes within {min_static:.4f} m of obstacle "
+                        f"{s_worst['obstacle']} at t = {s_worst['t']:.2f} s (d_min = {d_min})")
+    if not vehicles_ok:
+        i, j = v_worst["pair"]
+        problems.append(f"cars {i} and {j} come within {min_vehicles:.4f} m at t = {v_worst['t']:.2f} s "
+                        f"(d_min = {d_min})")
+    for f in b_failed[:5]:
+        problems.append(f"car {f['vehicle']}: {f['signal']} = {f['value']} outside {f['limit']} at "
+                        f"t = {f['t']} s")
+    if not drift_ok:
+        vid = max(dyn, key=lambda k: dyn[k]["max_drift"])
+        problems.append(f"car {vid}: integrating its inputs drifts {max_drift:.3f} m from its positions "
+                        f"(t = {dyn[vid]['t']} s; limit {opt['drift_tol']} m)")
+    for vid, g in goals.items():
+        if not g["ok"]:
+            why = [k for k in ("rear_in_back_cell", "front_in_front_cell", "heading_ok", "at_rest")
+                   if not g[k]]
+            problems.append(f"car {vid} does not end in its goal: {', '.join(why)} failed")
+
+    passed = bool(sampling_ok and static_ok and vehicles_ok and bounds_ok and drift_ok and goals_ok)
+    p = scenario.vehicle
+    motion = 0.0
+    for tr in trajs.values():
+        step = np.hypot(np.diff(tr.x), np.diff(tr.y)) + np.abs(np.diff(np.unwrap(tr.psi))) * body_radius(p)
+        motion = max(motion, float(step.max()))
+    per_car = {}
+    for vid in trajs:
+        per_car[str(vid)] = {"min_clearance_static": _r(s_per_car[vid]),
+                             "max_drift": _r(dyn[vid]["max_drift"]),
+                             "bounds_ok": all(r["ok"] for r in b_per_car[vid].values()),
+                             "goal_ok": goals[vid]["ok"], "end_time": _r(trajs[vid].t[-1], 4),
+                             "on_arrival": next(v.on_arrival for v in scenario.vehicles if v.id == vid),
+                             "dynamics": dyn[vid], "bounds": b_per_car[vid], "goal": goals[vid]}
+    worst_static = {k: (_r(v) if isinstance(v, float) else v) for k, v in s_worst.items()}
+    worst_vehicles = ({k: (_r(v) if isinstance(v, float) else v) for k, v in v_worst.items()}
+                      if v_pairs else None)
+    return {
+        "passed": passed,
+        "min_clearance_static": _r(min_static),
+        "min_clearance_vehicles": _r(min_vehicles),
+        "max_drift": _r(max_drift),
+        "bounds_ok": bounds_ok,
+        "goals_ok": goals_ok,
+        "sampling_ok": sampling_ok,
+        "drift_ok": drift_ok,
+        "clearance_ok": bool(static_ok and vehicles_ok),
+        "d_min": d_min,
+        "problems": problems,
+        "details": {
+            "worst_static": worst_static,
+            "worst_vehicles": worst_vehicles,
+            "pairs": {k: _r(v) for k, v in v_pairs.items()},
+            "static_violations": s_viol[:50],
+            "vehicle_violations": v_viol[:50],
+            "bound_violations": b_failed[:50],
+            "max_sample_step": _r(max_dt),
+            "Ts": Ts,
+            "sample_motion_bound": _r(motion),
+            "options": opt,
+            "per_car": per_car,
+        },
+    }
+
+
+def summary_lines(report: dict[str, Any]) -> list[str]:
+    """A few human-readable lines for a verification report."""
+    def num(x: float | None, unit: str = " m") -> str:
+        return "n/a" if x is None else f"{x:.4f}{unit}"
+
+    ok = "PASSED" if report["passed"] else "FAILED"
+    lines = [f"verification {ok}: clearance static {num(report['min_clearance_static'])}, vehicles "
+             f"{num(report['min_clearance_vehicles'])} (d_min {report.get('d_min', '?')}), max drift "
+             f"{num(report['max_drift'])}, bounds {'ok' if report['bounds_ok'] else 'VIOLATED'}, goals "
+             f"{'ok' if report['goals_ok'] else 'NOT REACHED'}"]
+    lines += [f"  - {p}" for p in report.get("problems", [])]
+    return lines
