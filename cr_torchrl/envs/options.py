@@ -1,0 +1,56 @@
+"""The options of a grid-world env, shared by the PettingZoo env and the batched TorchRL env."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from cr_opt.scenario import Scenario, load_scenario
+from cr_torchrl.grid.render import Renderer
+from cr_torchrl.grid.rules import DISTANCES, GridCore, Rewards
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Everything that defines a grid world apart from the scenario."""
+
+    rewards: Rewards = field(default_factory=Rewards)
+    max_steps: int = 500  # truncation
+    arrival: str | tuple[str, ...] | None = None  # None: each car's on_arrival from the scenario
+    pixels_per_cell: int = 10  # 10 gives the paper's 140 x 140 observations
+    channels_first: bool = True  # observations [3, H, W]; False gives [H, W, 3]
+
+    @classmethod
+    def from_kwargs(cls, **kw: Any) -> EnvOptions:
+        """Accept the flat keyword options of ``parallel_env``: reward weights may be given as
+        ``rewards=Rewards(...)``, ``rewards={...}``, or one by one (``collision=-100``), and the distance
+        term as ``distance="center"``."""
+        names = {f.name for f in fields(cls)}
+        reward_names = {f.name for f in fields(Rewards)}
+        rewards = kw.pop("rewards", None) or kw.pop("reward", None) or Rewards()
+        if isinstance(rewards, dict):
+            rewards = Rewards(**rewards)
+        loose = {k: kw.pop(k) for k in list(kw) if k in reward_names}
+        if "distance" in kw:
+            d = kw.pop("distance")
+            if d not in DISTANCES:
+                raise ValueError(f"distance: unknown distance {d!r}; use one of {DISTANCES}")
+            loose["metric"] = d
+        if loose:
+            rewards = replace(rewards, **loose)
+        unknown = set(kw) - names
+        if unknown:
+            raise TypeError(f"unknown env option(s) {sorted(unknown)}; known: {sorted(names | reward_names)}"
+                            " and distance")
+        arrival = kw.pop("arrival", None)
+        if isinstance(arrival, list):
+            arrival = tuple(arrival)
+        return cls(rewards=rewards, arrival=arrival, **kw)
+
+
+def build_core(scenario: str | Scenario | dict, options: EnvOptions) -> tuple[GridCore, Renderer]:
+    """The rules and the renderer for a scenario under the given options."""
+    sc = load_scenario(scenario).with_arrival(
+        list(options.arrival) if isinstance(options.arrival, tuple) else options.arrival)
+    core = GridCore(sc, rewards=options.rewards, max_steps=options.max_steps)
+    return core, Renderer(core, options.pixels_per_cell, options.channels_first)
