@@ -10,8 +10,10 @@ grids starting at t = 0) and ``d_min``. The checks:
   sample a ``stay`` car remains at its last pose until the last car's end; a ``leave`` car is gone. Passing
   needs ``clearance >= d_min - clearance_tol`` (1e-3).
 * **bounds** - v, delta, a, omega and the rear-axle box, within ``bound_tol`` (1e-6).
-* **dynamics** - the inputs (a, omega) are held per sample (zero-order hold by default, first-order hold as
-  an option), v and delta are their exact integrals, and the kinematic bicycle
+* **dynamics** - the inputs (a, omega) are held per sample (zero-order hold by default; ``hold_period``
+  holds them on intervals of that length from t = 0 instead, which is exact for the NLP's inputs, constant
+  per finite element; ``hold="foh"`` interpolates them linearly), v and delta are their exact integrals,
+  and the kinematic bicycle
   ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
   ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
   given rear-axle positions is the drift; it must stay under ``drift_tol`` (0.1 m).
@@ -41,7 +43,7 @@ from cr_opt.scenario import Scenario
 SAMPLES_PER_STEP = 20
 HOLDS = ("zoh", "foh")
 DEFAULTS = dict(clearance_tol=1e-3, bound_tol=1e-6, drift_tol=0.1, heading_tol=math.pi / 10,
-                goal_v_tol=0.05, goal_delta_tol=0.05, hold="zoh")
+                goal_v_tol=0.05, goal_delta_tol=0.05, hold="zoh", hold_period=None)
 
 
 class VerifyInputError(ValueError):
@@ -178,53 +180,74 @@ def check_bounds(scenario: Scenario, trajs: Mapping[int, CarTrajectory], tol: fl
 # ------------------------------------------------------------------------------------------------------
 # dynamics
 # ------------------------------------------------------------------------------------------------------
-def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", rtol: float = 1e-9,
-                     atol: float = 1e-10) -> dict[str, np.ndarray]:
+def _held_pieces(t: np.ndarray, u: np.ndarray, period: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise-constant input: (breakpoints b_0 = t_0 < b_1 < ..., value on [b_j, b_j+1)).
+
+    Without a period each sample holds its value until the next sample. With a period P the input is
+    constant on [j P, (j + 1) P) and takes the value of the first sample at or after j P (the NLP holds its
+    inputs per finite element, and an element's boundaries need not lie on the sample grid).
+    """
+    if period is None:
+        return t[:-1], u[:-1]
+    starts = np.arange(0.0, t[-1] - 1e-9, period)
+    k = np.minimum(np.searchsorted(t, starts - 1e-9, side="left"), len(t) - 1)
+    return starts, u[k]
+
+
+def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", period: float | None = None,
+                     rtol: float = 1e-9, atol: float = 1e-10) -> dict[str, np.ndarray]:
     """Re-simulate a car from its first sample with its own inputs.
 
-    The inputs a, omega are held per sample interval: ``zoh`` keeps the value of the sample at the interval's
-    start, ``foh`` interpolates linearly between samples. Then v and delta are exact (polynomial) integrals
-    of the held inputs, and (x, y, psi) are integrated by ``solve_ivp`` (DOP853) through the bicycle model.
-    Returns the simulated arrays x, y, psi, v, delta at the sample times.
+    ``zoh``: the inputs a, omega are held piecewise constant - per sample interval, or per ``period``
+    seconds from t = 0 when the producer says its inputs are constant on such intervals (see
+    :func:`_held_pieces`). ``foh``: linear between samples (for inputs that are continuous). Then v and
+    delta are the exact integrals of the held inputs, and (x, y, psi) are integrated by ``solve_ivp``
+    (DOP853) through the bicycle model. Returns the simulated x, y, psi, v, delta at the sample times.
     """
     if hold not in HOLDS:
         raise ValueError(f"unknown hold {hold!r}: use one of {HOLDS}")
+    if period is not None and not period > 0:
+        raise ValueError(f"hold period must be positive, got {period}")
     t = np.asarray(tr.t, float)
     a, w = np.asarray(tr.a, float), np.asarray(tr.omega, float)
-    h = np.diff(t)
-    if hold == "zoh":
-        dv = a[:-1] * h
-        dd = w[:-1] * h
-    else:
-        dv = 0.5 * (a[:-1] + a[1:]) * h
-        dd = 0.5 * (w[:-1] + w[1:]) * h
-    V = float(tr.v[0]) + np.concatenate([[0.0], np.cumsum(dv)])
-    D = float(tr.delta[0]) + np.concatenate([[0.0], np.cumsum(dd)])
     n = len(t)
+    if hold == "zoh":
+        bp, ua = _held_pieces(t, a, period)
+        _, uw = _held_pieces(t, w, period)
+        ca = cw = np.zeros_like(ua)
+    else:
+        bp, ua, uw = t[:-1], a[:-1], w[:-1]
+        h = np.diff(t)
+        ca, cw = np.diff(a) / h, np.diff(w) / h
+    seg = np.diff(np.append(bp, t[-1]))
+    V = float(tr.v[0]) + np.concatenate([[0.0], np.cumsum(ua * seg + 0.5 * ca * seg**2)])
+    D = float(tr.delta[0]) + np.concatenate([[0.0], np.cumsum(uw * seg + 0.5 * cw * seg**2)])
+    m = len(bp)
 
-    def held(s: float) -> tuple[float, float]:
-        k = min(max(int(np.searchsorted(t, s, side="right")) - 1, 0), n - 2)
-        tau = s - t[k]
-        if hold == "zoh":
-            return V[k] + a[k] * tau, D[k] + w[k] * tau
-        ca, cw = (a[k + 1] - a[k]) / h[k], (w[k + 1] - w[k]) / h[k]
-        return V[k] + a[k] * tau + 0.5 * ca * tau * tau, D[k] + w[k] * tau + 0.5 * cw * tau * tau
+    def held(s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        k = np.clip(np.searchsorted(bp, s, side="right") - 1, 0, m - 1)
+        tau = s - bp[k]
+        return (V[k] + ua[k] * tau + 0.5 * ca[k] * tau * tau,
+                D[k] + uw[k] * tau + 0.5 * cw[k] * tau * tau)
 
     def rhs(s: float, z: np.ndarray) -> list[float]:
         v, d = held(s)
         return [v * math.cos(z[2]), v * math.sin(z[2]), v * math.tan(d) / wheelbase]
 
+    step = float(np.min(seg)) if period is None else min(float(np.max(np.diff(t))), period)
     sol = solve_ivp(rhs, (t[0], t[-1]), [tr.x[0], tr.y[0], tr.psi[0]], method="DOP853", t_eval=t,
-                    rtol=rtol, atol=atol, max_step=float(np.max(h)) * 4)
+                    rtol=rtol, atol=atol, max_step=max(step, 1e-6) * 4)
     if not sol.success or sol.y.shape[1] != n:
         raise RuntimeError(f"car {tr.id}: the ODE solver failed: {sol.message}")
-    return {"x": sol.y[0], "y": sol.y[1], "psi": sol.y[2], "v": V, "delta": D}
+    v_s, d_s = held(t)
+    return {"x": sol.y[0], "y": sol.y[1], "psi": sol.y[2], "v": v_s, "delta": d_s}
 
 
-def check_dynamics(scenario: Scenario, trajs: Mapping[int, CarTrajectory], hold: str):
+def check_dynamics(scenario: Scenario, trajs: Mapping[int, CarTrajectory], hold: str,
+                   period: float | None = None):
     per_car: dict[int, dict[str, Any]] = {}
     for vid, tr in trajs.items():
-        sim = integrate_inputs(tr, scenario.vehicle.wheelbase, hold=hold)
+        sim = integrate_inputs(tr, scenario.vehicle.wheelbase, hold=hold, period=period)
         pos = np.hypot(sim["x"] - tr.x, sim["y"] - tr.y)
         k = int(np.argmax(pos))
         per_car[vid] = {"max_drift": float(pos[k]), "t": _r(tr.t[k], 4),
@@ -304,7 +327,7 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
     s_worst, s_per_car, s_viol = static_clearance(scenario, trajs, threshold)
     v_worst, v_pairs, v_viol = vehicle_clearance(scenario, trajs, threshold)
     b_per_car, b_failed = check_bounds(scenario, trajs, opt["bound_tol"])
-    dyn = check_dynamics(scenario, trajs, opt["hold"])
+    dyn = check_dynamics(scenario, trajs, opt["hold"], opt["hold_period"])
     goals = check_goals(scenario, trajs, heading_tol=opt["heading_tol"], v_tol=opt["goal_v_tol"],
                         delta_tol=opt["goal_delta_tol"], tol=opt["bound_tol"])
     missing = sorted({v.id for v in scenario.vehicles} - set(trajs))

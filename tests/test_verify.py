@@ -196,3 +196,25 @@ def test_summary_lines():
     lines = summary_lines(rep)
     assert lines[0].startswith("verification FAILED")
     assert any("cars 0 and 1" in ln for ln in lines)
+
+
+def test_inputs_held_per_element_off_the_sample_grid():
+    """The NLP holds its inputs per finite element (h = 0.57 s here, not a multiple of dt = 0.05 s)."""
+    h, fine, T = 0.57, 0.01, 5.7
+    tt = np.arange(int(round(T / fine)) + 1) * fine
+    j = np.minimum(np.floor(tt / h + 1e-9).astype(int), 9)
+    rng = np.random.default_rng(3)
+    a_el, w_el = rng.uniform(-1.2, 1.2, 10), rng.uniform(-0.5, 0.5, 10)
+    truth = simulate(0, 5.0, 5.0, 0.3, a_el[j], w_el[j], fine, substeps=8)
+    sub = slice(None, None, 5)  # the 0.05 s resample of the exact solution
+    tr = CarTrajectory(id=0, **{k: getattr(truth, k)[sub] for k in ("t", "x", "y", "psi", "v", "delta", "a",
+                                                                   "omega")})
+    per_sample = integrate_inputs(tr, 2.5)
+    per_element = integrate_inputs(tr, 2.5, period=h)
+    d_sample = np.max(np.hypot(per_sample["x"] - tr.x, per_sample["y"] - tr.y))
+    d_element = np.max(np.hypot(per_element["x"] - tr.x, per_element["y"] - tr.y))
+    assert d_element < 1e-6
+    assert d_sample > 100 * d_element  # holding per sample is only approximate here
+    sc = lane_scenario([EAST, WEST])
+    rep = verify(sc, [tr], Ts=2.75, hold_period=h)
+    assert rep["details"]["per_car"]["0"]["dynamics"]["max_drift"] < 1e-6
