@@ -1,0 +1,23 @@
+# cr_opt.config.OptConfig defaults (a flat mapping of its fields; compose with Hydra as `opt: default`)
+degree: 5                 # Radau collocation degree
+elements_per_step: 5      # finite elements per RL step
+Ts_bar: 3.0               # s, fixed RL-step duration of the single-car stages; joint-stage initial guess
+Ts_bounds: [0.5, 10.0]    # s, bounds on the shared Ts of the joint stage
+shrink: 0.5               # m, inward shrink of the strategy-guided squares
+d_min: 0.05               # m, minimum clearance
+cost: paper               # paper: delta^2 + v^2 omega^2 + a^2 + 1 | authors: a^2 + v^2 omega^2 + delta^2, + T^2
+final: paper              # paper: Table 1 box (goal back cell, heading +- final_heading_tol) | authors
+final_heading_tol: 0.3141592653589793   # rad, pi/10
+final_heading_fixed: false  # authors' final condition only: fix the goal heading
+linear_solver: mumps      # mumps | spral
+mu_strategy: adaptive     # adaptive | monotone
+tol: 0.001
+constr_viol_tol: 0.0001
+max_iter: 1000
+pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
+active_set: true          # exact dense check after the joint solve, add violated points, re-solve
+active_set_rounds: 5
+obstacle_margin: null     # m, static blocks only where closer; null = every obstacle at every point
+dense_check_points: 10    # samples per finite element in the exact check
+dt: 0.05                  # s, resample step of the output trajectories
+print_level: 0            # IPOPT print level

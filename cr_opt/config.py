@@ -1,0 +1,173 @@
+"""Every option of the trajectory optimisation, in one typed dataclass.
+
+``conf/opt/default.yaml`` mirrors the defaults field by field, so Hydra can compose it (``opt=default``) and
+hand the mapping to :meth:`OptConfig.from_dict`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+COSTS = ("paper", "authors")
+FINALS = ("paper", "authors")
+LINEAR_SOLVERS = ("mumps", "spral")  # what the casadi wheel ships; HSL is absent (and probing it can crash)
+MU_STRATEGIES = ("adaptive", "monotone")
+
+
+class OptConfigError(ValueError):
+    """A bad option. The message names the field."""
+
+    def __init__(self, field: str, problem: str):
+        self.field = field
+        super().__init__(f"opt config: {field}: {problem}")
+
+
+@dataclass
+class OptConfig:
+    """Options of the progressive NLPs.
+
+    Discretisation: Radau collocation of ``degree`` on ``elements_per_step`` finite elements per RL step;
+    ``Ts_bar`` is the fixed RL-step duration of the single-car stages and the initial guess of the shared
+    ``Ts`` of the joint stage, which is bounded to ``Ts_bounds``.
+
+    Cost ``"paper"``: the stage cost c = delta^2 + v^2 omega^2 + a^2 + 1 integrated over each car's horizon.
+    The paper writes the first term as "psi^2"; it is the steering angle delta^2 (the authors' code
+    penalises delta, and a heading penalty would depend on the arbitrary angle origin). ``"authors"``: the
+    integral of a^2 + v^2 omega^2 + delta^2 plus, per car, (its total time Ts K_i)^2.
+
+    Final condition ``"paper"`` (the paper's Table 1): the rear axle in the (unshrunk) goal back cell, the
+    heading within +-pi/10 of the goal heading, and v = delta = 0; Table 1's text adds that the inputs are
+    zero too, so a = omega = 0 on the last finite element (inputs are held per element, so the car stands
+    still during it). ``"authors"``: the rear and front axles in the shrunk goal squares, v = delta = 0,
+    a = omega = 0 on the last element, and with ``final_heading_fixed`` the goal heading exactly.
+
+    Car-car constraints of the joint stage: a pair (i, j) at a collocation point gets its block only where
+    the warm start puts the two bodies within ``pair_margin`` metres (None: every pair and point). With
+    ``active_set`` the solution is then checked exactly on a dense grid, violated pairs/points are added
+    and the problem re-solved, at most ``active_set_rounds`` times. ``obstacle_margin`` does the same for
+    the static obstacles (None: every obstacle at every point).
+    """
+
+    degree: int = 5
+    elements_per_step: int = 5
+    Ts_bar: float = 3.0
+    Ts_bounds: tuple[float, float] = (0.5, 10.0)
+    shrink: float = 0.5
+    d_min: float = 0.05
+    cost: str = "paper"
+    final: str = "paper"
+    final_heading_tol: float = math.pi / 10
+    final_heading_fixed: bool = False
+    linear_solver: str = "mumps"
+    mu_strategy: str = "adaptive"
+    tol: float = 1e-3
+    constr_viol_tol: float = 1e-4
+    max_iter: int = 1000
+    pair_margin: float | None = 1.5
+    active_set: bool = True
+    active_set_rounds: int = 5
+    obstacle_margin: float | None = None
+    dense_check_points: int = 10  # samples per finite element of the exact post-solve check
+    dt: float = 0.05
+    print_level: int = 0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def pos_int(name: str, lo: int = 1) -> None:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise OptConfigError(name, f"expected an integer >= {lo}, got {v!r}")
+
+        def pos_num(name: str, allow_zero: bool = False, allow_none: bool = False) -> None:
+            v = getattr(self, name)
+            if v is None and allow_none:
+                return
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise OptConfigError(name, f"expected a number, got {v!r}")
+            if v < 0 or (v == 0 and not allow_zero):
+                raise OptConfigError(name, f"expected a {'non-negative' if allow_zero else 'positive'} "
+                                     f"number, got {v!r}")
+
+        def choice(name: str, options: tuple[str, ...]) -> None:
+            v = getattr(self, name)
+            if v not in options:
+                raise OptConfigError(name, f"expected one of {list(options)}, got {v!r}")
+
+        def flag(name: str) -> None:
+            if not isinstance(getattr(self, name), bool):
+                raise OptConfigError(name, f"expected true or false, got {getattr(self, name)!r}")
+
+        pos_int("degree")
+        pos_int("elements_per_step")
+        pos_int("max_iter")
+        pos_int("active_set_rounds", 0)
+        pos_int("dense_check_points")
+        pos_int("print_level", 0)
+        for n in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "final_heading_tol"):
+            pos_num(n)
+        pos_num("shrink", allow_zero=True)
+        pos_num("pair_margin", allow_zero=True, allow_none=True)
+        pos_num("obstacle_margin", allow_zero=True, allow_none=True)
+        if self.shrink >= 1.25:
+            raise OptConfigError("shrink", f"{self.shrink} leaves no square of a 2.5 m cell; use < 1.25")
+        b = self.Ts_bounds
+        if (not isinstance(b, (list, tuple)) or len(b) != 2
+                or not all(isinstance(q, (int, float)) and not isinstance(q, bool) for q in b)
+                or not 0 < b[0] < b[1]):
+            raise OptConfigError("Ts_bounds", f"expected [low, high] with 0 < low < high, got {b!r}")
+        self.Ts_bounds = (float(b[0]), float(b[1]))
+        if not self.Ts_bounds[0] <= self.Ts_bar <= self.Ts_bounds[1]:
+            raise OptConfigError("Ts_bar", f"{self.Ts_bar} is outside Ts_bounds {list(self.Ts_bounds)}")
+        choice("cost", COSTS)
+        choice("final", FINALS)
+        choice("linear_solver", LINEAR_SOLVERS)
+        choice("mu_strategy", MU_STRATEGIES)
+        flag("final_heading_fixed")
+        flag("active_set")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> OptConfig:
+        """Build from a flat mapping (a YAML file or a Hydra node); unknown keys are an error."""
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            try:  # an OmegaConf DictConfig
+                from omegaconf import OmegaConf
+                data = OmegaConf.to_container(data, resolve=True)
+            except Exception as e:  # noqa: BLE001 - anything not a mapping is the caller's error
+                raise OptConfigError("<config>", f"expected a mapping, got {type(data).__name__}") from e
+            if not isinstance(data, dict):
+                raise OptConfigError("<config>", f"expected a mapping, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        for k in data:
+            if k not in known:
+                raise OptConfigError(str(k), f"unknown option; known options are {sorted(known)}")
+        kw = dict(data)
+        if "Ts_bounds" in kw and isinstance(kw["Ts_bounds"], list):
+            kw["Ts_bounds"] = tuple(kw["Ts_bounds"])
+        for k in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "shrink", "final_heading_tol"):
+            if isinstance(kw.get(k), int) and not isinstance(kw.get(k), bool):
+                kw[k] = float(kw[k])
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["Ts_bounds"] = list(self.Ts_bounds)
+        return d
+
+    def ipopt_options(self) -> dict[str, Any]:
+        """nlpsol options for IPOPT."""
+        return {
+            "ipopt.linear_solver": self.linear_solver,
+            "ipopt.mu_strategy": self.mu_strategy,
+            "ipopt.tol": self.tol,
+            "ipopt.constr_viol_tol": self.constr_viol_tol,
+            "ipopt.max_iter": self.max_iter,
+            "ipopt.print_level": self.print_level,
+            "ipopt.sb": "yes",
+            "print_time": False,
+        }

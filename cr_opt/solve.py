@@ -1,0 +1,209 @@
+"""``solve``: strategies -> trajectories, through the progressive stages of paper section 4.
+
+1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar), 3 H-OBCA duals, 4 OBCA OCP (per car),
+5 car-car duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations).
+A stage that fails is recorded and the next stage still starts from its iterate; the result then carries
+``status = "failed:<first failed stage>"`` unless the joint stage recovers, and ``trajectories`` holds the
+last stage that every car passed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from cr_opt.collocation import evaluate
+from cr_opt.config import OptConfig
+from cr_opt.guide import CarGuide, car_guide
+from cr_opt.result import CarTrajectory, OptResult, StageRecord
+from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_violations, merge_points, pair_selection
+from cr_opt.stages.nlp import Solution
+from cr_opt.stages.obca import (
+    PairDuals,
+    StaticDuals,
+    build_static_dual_ws,
+    pair_duals_from,
+    static_duals_from,
+    static_selection,
+)
+from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
+from cr_opt.strategies import Strategies
+
+Progress = Callable[[str], None]
+
+
+def resample(vid: int, Z: np.ndarray, U: np.ndarray, h: float, config: OptConfig) -> CarTrajectory:
+    """The collocation polynomials at t = 0, dt, 2 dt, ... and at the horizon N h itself (the last interval
+    may be shorter than dt, so the final state is exact)."""
+    T = U.shape[1] * h
+    t = np.arange(0.0, T + 1e-9, config.dt)
+    if T - t[-1] > 1e-9:
+        t = np.append(t, T)
+    if U.shape[1] == 0:
+        z = np.repeat(Z[:, :1], len(t), axis=1)
+        u = np.zeros((2, len(t)))
+    else:
+        z, u = evaluate(Z, U, h, config.degree, t)
+    return CarTrajectory(vid, t, *z, *u)
+
+
+def _bezier_trajectory(scenario, g: CarGuide, config: OptConfig) -> CarTrajectory:
+    T = g.K * config.Ts_bar
+    t = np.arange(0.0, T + 1e-9, config.dt)
+    z = bezier_states(scenario, g, config, t)
+
+    def grad(q: np.ndarray) -> np.ndarray:
+        return np.gradient(q, t) if len(t) > 1 else np.zeros_like(q)
+
+    return CarTrajectory(g.id, t, *z, grad(z[3]), grad(z[4]))
+
+
+def solve(strategies: Strategies, config: OptConfig | None = None,
+          progress: Progress | None = None) -> OptResult:
+    """Run every stage on ``strategies``. Never raises for a solver failure; raises TypeError/ValueError for
+    bad input, naming the field."""
+    if not isinstance(strategies, Strategies):
+        raise TypeError(f"strategies: expected cr_opt.strategies.Strategies, got {type(strategies).__name__}")
+    config = OptConfig() if config is None else config
+    if not isinstance(config, OptConfig):
+        raise TypeError(f"config: expected OptConfig, got {type(config).__name__}")
+    config.validate()
+    say = progress or (lambda _msg: None)
+    scenario = strategies.scenario
+    guides: dict[int, CarGuide] = {}
+    for v in scenario.vehicles:
+        try:
+            guides[v.id] = car_guide(scenario, strategies.states[v.id], v.id, config)
+        except (KeyError, ValueError) as e:
+            raise ValueError(f"strategies.vehicles[id={v.id}].states: {e}") from None
+    ids = sorted(guides)
+    records: list[StageRecord] = []
+    progressive: dict[str, dict[int, CarTrajectory]] = {}
+    failed: list[str] = []
+    h_bar = config.Ts_bar / config.elements_per_step
+
+    def record(name: str, sol: Solution, vehicle: int | None, **extra) -> None:
+        rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations, seconds=sol.seconds,
+                          objective=None if not np.isfinite(sol.objective) else sol.objective,
+                          vehicle=vehicle, success=sol.success, extra=extra)
+        records.append(rec)
+        who = f" car {vehicle}" if vehicle is not None else ""
+        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {sol.seconds:.2f} s")
+        if not sol.success and name not in failed:
+            failed.append(name)
+
+    # 1. Bezier guess
+    Zb = {}
+    progressive["bezier"] = {}
+    for i in ids:
+        Zb[i] = bezier_states(scenario, guides[i], config)
+        progressive["bezier"][i] = _bezier_trajectory(scenario, guides[i], config)
+        records.append(StageRecord("bezier", "ok", vehicle=i))
+        say(f"stage bezier car {i}: ok")
+    best = ("bezier", {i: progressive["bezier"][i] for i in ids}, config.Ts_bar)
+
+    def single_stage(name: str, build) -> tuple[dict, dict, bool]:
+        Z, U, ok = {}, {}, True
+        progressive[name] = {}
+        for i in ids:
+            sol = build(i).solve()
+            record(name, sol, i)
+            Z[i], U[i] = sol.values["Z"], sol.values["U"]
+            ok &= sol.success
+            progressive[name][i] = resample(i, Z[i], U[i], h_bar, config)
+        return Z, U, ok
+
+    # 2. strategy-guided, per car, fixed Ts
+    Zg, Ug, ok = single_stage("guided", lambda i: build_guided(scenario, guides[i], config, Zb[i]))
+    if ok:
+        best = ("guided", progressive["guided"], config.Ts_bar)
+
+    # 3. H-OBCA duals against the static obstacles
+    static_pts: dict[int, dict[int, list[int]]] = {}
+    static_duals: dict[int, StaticDuals | None] = {}
+    for i in ids:
+        static_pts[i] = static_selection(scenario, Zg[i], config.obstacle_margin)
+        static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i, "")
+
+    # 4. OBCA, per car
+    Zo, Uo, ok = single_stage("obca", lambda i: build_obca(scenario, guides[i], config, Zg[i], Ug[i],
+                                                           static_pts[i], static_duals[i]))
+    if ok:
+        best = ("obca", progressive["obca"], config.Ts_bar)
+    for i in ids:  # the OBCA iterate can have moved: refresh the selection and duals if they are pruned
+        if config.obstacle_margin is not None:
+            static_pts[i] = static_selection(scenario, Zo[i], config.obstacle_margin)
+        static_duals[i] = _static_ws(scenario, Zo[i], static_pts[i], config, record, i, "")
+
+    # 5. car-car duals
+    pair_pts = pair_selection(scenario, guides, Zo, config.pair_margin)
+    pair_duals = _pair_ws(scenario, Zo, pair_pts, config, record)
+
+    # 6. joint, with the exact check and re-solve
+    init = JointInit(Zo, Uo, static_duals, pair_duals, config.Ts_bar)
+    Ts = None
+    joint_ok = False
+    for rnd in range(config.active_set_rounds + 1):
+        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init)
+        sol = prob.solve()
+        npair = sum(len(v) for v in pair_pts.values())
+        nstat = sum(len(c) for p in static_pts.values() for c in p.values())
+        record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat)
+        Z = {i: sol.values[f"c{i}Z"] for i in ids}
+        U = {i: sol.values[f"c{i}U"] for i in ids}
+        Ts_r = float(sol.values["Ts"][0, 0])
+        if not sol.success:
+            break
+        Ts = Ts_r
+        h = Ts / config.elements_per_step
+        progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
+        new_pairs, new_static, min_pair, min_static = dense_violations(
+            scenario, guides, Z, U, Ts, config, pair_pts, static_pts)
+        records[-1].extra.update(min_clearance_vehicles=min_pair if np.isfinite(min_pair) else None,
+                                 min_clearance_static=min_static)
+        if not config.active_set or (not new_pairs and not new_static):
+            joint_ok = True  # clean, or the check is off
+            break
+        say(f"stage joint: exact check adds {sum(map(len, new_pairs.values()))} car-car and "
+            f"{sum(len(c) for p in new_static.values() for c in p.values())} static points")
+        pair_pts = merge_points(pair_pts, new_pairs)
+        sd = {}
+        for i in ids:
+            if i in new_static:
+                static_pts[i] = merge_points(static_pts[i], new_static[i])
+                sd[i] = _static_ws(scenario, Z[i], static_pts[i], config, record, i, "")
+            else:
+                sd[i] = static_duals_from(sol, f"c{i}", static_pts[i])
+        init = JointInit(Z, U, sd, _pair_ws(scenario, Z, pair_pts, config, record), Ts)
+    else:
+        failed.append("joint")  # rounds exhausted with violations left
+    if not joint_ok and "joint" not in failed:
+        failed.append("joint")
+    if joint_ok:
+        best = ("joint", progressive["joint"], Ts)
+        status = "solved"
+    else:
+        status = f"failed:{failed[0]}"
+    say(f"result: {status} (trajectories from stage {best[0]}, Ts = {best[2]:.3f} s)")
+    return OptResult(scenario=scenario, strategies=strategies, status=status, Ts=best[2], dt=config.dt,
+                     stages=records, trajectories=dict(best[1]), progressive=progressive)
+
+
+def _static_ws(scenario, Z, points, config, record, i, prefix) -> StaticDuals | None:
+    if not any(points.values()):
+        return None
+    sol = build_static_dual_ws(scenario, Z, points, config).solve()
+    record("hobca_dual", sol, i)
+    return static_duals_from(sol, prefix, points)
+
+
+def _pair_ws(scenario, Z, points, config, record) -> PairDuals | None:
+    if not any(points.values()):
+        return None
+    sol = build_pair_dual(scenario, Z, points, config).solve()
+    record("joint_dual", sol, None, pair_points=sum(len(v) for v in points.values()))
+    return pair_duals_from(sol, points)
+
+
+__all__ = ["solve", "resample", "guess_inputs"]

@@ -1,0 +1,65 @@
+"""Single-car stages: the Bezier guess (1), the strategy-guided OCP (2) and the OBCA OCP (4).
+
+Each ``build_*`` makes a :class:`~cr_opt.stages.nlp.Problem` from data with its initial guess set;
+solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; only the joint stage frees it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cr_opt.bezier import bezier_guess
+from cr_opt.config import OptConfig
+from cr_opt.guide import CarGuide
+from cr_opt.scenario import Scenario
+from cr_opt.stages.car import add_car, car_times
+from cr_opt.stages.nlp import NLP, Problem
+from cr_opt.stages.obca import StaticDuals, add_static_obca
+
+
+def bezier_states(scenario: Scenario, guide: CarGuide, config: OptConfig, t: np.ndarray | None = None,
+                  Ts: float | None = None) -> np.ndarray:
+    """Stage 1: the Bezier guess (5, len(t)), at the collocation points when t is None."""
+    Ts = config.Ts_bar if Ts is None else Ts
+    if t is None:
+        t = car_times(guide, config, Ts)
+    vp = scenario.vehicle
+    return bezier_guess(guide.nominal, guide.directions, Ts, t, vp.wheelbase, vp.delta[1])
+
+
+def guess_inputs(Z: np.ndarray, config: OptConfig, h: float) -> np.ndarray:
+    """Element-wise inputs from finite differences of v and delta over each element."""
+    d = config.degree
+    N = (Z.shape[1] - 1) // d
+    if N == 0:
+        return np.zeros((2, 0))
+    ends = Z[3:5, d::d] - Z[3:5, 0:-1:d]
+    U = ends / h
+    U[:, -1] = 0.0
+    return U
+
+
+def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray,
+                 U0: np.ndarray | None = None) -> Problem:
+    """Stage 2: the single-car strategy-guided OCP with Ts = Ts_bar, warm-started at (Z0, U0)."""
+    nlp = NLP(f"guided_{guide.id}")
+    h = config.Ts_bar / config.elements_per_step
+    add_car(nlp, scenario, guide, config, h, "")
+    prob = nlp.build(config)
+    prob.set_initial("Z", Z0)
+    prob.set_initial("U", guess_inputs(Z0, config, h) if U0 is None else U0)
+    return prob
+
+
+def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
+               points: dict[int, list[int]], duals: StaticDuals | None) -> Problem:
+    """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
+    trajectory and the H-OBCA duals."""
+    nlp = NLP(f"obca_{guide.id}")
+    h = config.Ts_bar / config.elements_per_step
+    car = add_car(nlp, scenario, guide, config, h, "")
+    add_static_obca(nlp, "", car.Z, scenario, points, config.d_min, duals)
+    prob = nlp.build(config)
+    prob.set_initial("Z", Z0)
+    prob.set_initial("U", U0)
+    return prob
