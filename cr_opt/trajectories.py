@@ -2,7 +2,8 @@
 
 Keys fixed by the format: ``format``, ``scenario``, ``status`` ("solved" or "failed:<stage>"), ``Ts``,
 ``dt``, ``vehicles`` ([{id, t, x, y, psi, v, delta, a, omega}], rear-axle pose, every car on the common
-resample step ``dt`` from t = 0), ``stages`` (one record per solve) and ``verification``. This writer adds:
+resample step ``dt`` from t = 0; only the last step, which ends at the car's horizon, may be shorter),
+``stages`` (one record per solve) and ``verification``. This writer adds:
 
 * ``strategies`` - the ``cr-strategies/1`` dict the trajectories were solved from;
 * ``config`` - the optimisation options used (``OptConfig.to_dict()``);
@@ -186,12 +187,16 @@ def _car(source: str, fld: str, v: Any, dt: float, ids: set[int]) -> CarTrajecto
     if abs(t[0]) > 1e-9:
         raise TrajectoriesError(source, f"{fld}.t", f"starts at {t[0]}, not 0", "times start at t = 0")
     if n > 1:
+        # every step is dt, except that the last one may be shorter: it ends exactly at the horizon
         step = np.diff(t)
-        bad = np.flatnonzero(np.abs(step - dt) > 1e-6 * max(1.0, dt))
-        if bad.size:
-            k = int(bad[0])
+        tol = 1e-6 * max(1.0, dt)
+        bad = np.abs(step - dt) > tol
+        bad[-1] = not (0 < step[-1] <= dt + tol)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
             raise TrajectoriesError(source, f"{fld}.t[{k + 1}]", f"step {step[k]:.6g} s differs from dt = "
-                                    f"{dt}", "every car's arrays share the resample step dt")
+                                    f"{dt}", "every car's arrays share the resample step dt (only the "
+                                    "last step, to the horizon, may be shorter)")
     return CarTrajectory(id=vid, **arrays)
 
 

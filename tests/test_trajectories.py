@@ -96,6 +96,16 @@ def test_validation_errors_name_file_and_field(mutate, field, text):
     assert text in str(e.value)
 
 
+def test_a_shorter_last_step_is_allowed():
+    d = copy.deepcopy(_good())
+    car0 = d["vehicles"][0]
+    car0["t"][-1] = car0["t"][-2] + 0.02  # the horizon is not on the dt grid
+    assert validate_trajectories_dict(d).vehicles[0].end_time == pytest.approx(car0["t"][-1])
+    car0["t"][-1] = car0["t"][-2] + 0.07
+    with pytest.raises(TrajectoriesError, match="differs from dt"):
+        validate_trajectories_dict(d)
+
+
 def test_load_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_trajectories(tmp_path / "nope.json")
