@@ -23,19 +23,19 @@ class EnvOptions:
     @classmethod
     def from_kwargs(cls, **kw: Any) -> EnvOptions:
         """Accept the flat keyword options of ``parallel_env``: reward weights may be given as
-        ``rewards=Rewards(...)``, ``rewards={...}``, or one by one (``collision=-100``), and the distance
-        term as ``distance="center"``."""
+        ``rewards=Rewards(...)``, ``rewards={...}``, or one by one (``collision=-100``); the distance
+        term's kind as ``distance="center"`` (a number for ``distance`` is its weight r_d)."""
         names = {f.name for f in fields(cls)}
         reward_names = {f.name for f in fields(Rewards)}
         rewards = kw.pop("rewards", None) or kw.pop("reward", None) or Rewards()
         if isinstance(rewards, dict):
             rewards = Rewards(**rewards)
-        loose = {k: kw.pop(k) for k in list(kw) if k in reward_names}
-        if "distance" in kw:
+        if isinstance(kw.get("distance"), str):  # the distance term's kind, not its weight
             d = kw.pop("distance")
             if d not in DISTANCES:
                 raise ValueError(f"distance: unknown distance {d!r}; use one of {DISTANCES}")
-            loose["metric"] = d
+            kw["metric"] = d
+        loose = {k: kw.pop(k) for k in list(kw) if k in reward_names}
         if loose:
             rewards = replace(rewards, **loose)
         unknown = set(kw) - names
