@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,12 +127,20 @@ def result_to_dict(result: OptResult, *, config: dict[str, Any] | None = None,
     return _clean(d)
 
 
+def publish(path: Path) -> Path:
+    """Give a finished output the usual permissions (the atomic writer's temporary file is private)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
+    return path
+
+
 def write_trajectories(path: str | Path, data: OptResult | dict[str, Any], **kw: Any) -> Path:
     """Validate, then write atomically. ``data`` is an OptResult (``kw`` as for :func:`result_to_dict`)
     or an already built dict."""
     d = result_to_dict(data, **kw) if isinstance(data, OptResult) else _clean(data)
     validate_trajectories_dict(d, source=str(path))
-    return atomic_write_json(path, d, indent=None)
+    return publish(atomic_write_json(path, d, indent=None))
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -1,0 +1,429 @@
+"""``cr-opt``: strategies to verified trajectories, figures and a GIF (also ``python -m cr_opt``).
+
+    cr-opt solve strategies.json -o outdir/ [--config conf/opt/default.yaml] [--set key=value ...]
+                 [--dt S] [--d-min M] [--linear-solver mumps|spral] [--cost paper|authors] [--max-iter N]
+    cr-opt verify outdir/trajectories.json [--json] [--write]
+    cr-opt plot outdir/trajectories.json [-o outdir/]
+
+Exit codes: 0 solved and verified; 1 the solve failed or the verification failed (everything that exists
+is still written); 2 a bad file, option or strategy (one line naming the file or field and the fix).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+# config options with their own flags: flag dest -> OptConfig field
+FLAG_FIELDS = {"dt": "dt", "d_min": "d_min", "linear_solver": "linear_solver", "cost": "cost",
+               "max_iter": "max_iter", "final": "final", "Ts_bar": "Ts_bar", "shrink": "shrink"}
+
+
+class UsageError(Exception):
+    """A bad input: printed as one line, exit code 2."""
+
+
+def _err(msg: str) -> None:
+    print(f"cr-opt: error: {msg}", file=sys.stderr)
+
+
+# ------------------------------------------------------------------------------------------------------
+# arguments
+# ------------------------------------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line and exit 2, like every other input error
+        _err(f"{message} (see `{self.prog} --help`)")
+        raise SystemExit(EXIT_USAGE)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cr-opt", description="Strategy-guided trajectory optimisation: strategies -> "
+                "collision-free trajectories (paper section 4), verification, figures, GIF.")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, required=True)
+
+    s = sub.add_parser("solve", help="solve a cr-strategies/1 file and write trajectories, figures, a GIF")
+    s.add_argument("strategies", help="a cr-strategies/1 JSON file (from cr-rollout, cr-plan or by hand)")
+    s.add_argument("-o", "--out", required=True, help="output folder (created if missing)")
+    s.add_argument("--config", help="a YAML file of OptConfig fields (e.g. conf/opt/default.yaml)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set an OptConfig field (YAML value), repeatable; applied last")
+    s.add_argument("--dt", type=float, help="resample step of the output arrays [s] (default 0.05)")
+    s.add_argument("--d-min", dest="d_min", type=float, help="minimum clearance [m] (default 0.05)")
+    s.add_argument("--linear-solver", dest="linear_solver", help="IPOPT linear solver: mumps | spral")
+    s.add_argument("--cost", help="stage cost: paper | authors")
+    s.add_argument("--final", help="final condition: paper | authors")
+    s.add_argument("--max-iter", dest="max_iter", type=int, help="IPOPT iteration cap per solve")
+    s.add_argument("--Ts-bar", dest="Ts_bar", type=float, help="RL-step time of the single-car stages [s]")
+    s.add_argument("--shrink", type=float, help="inward shrink of the strategy-guided squares [m]")
+    s.add_argument("--on-arrival", dest="on_arrival", choices=("stay", "leave"),
+                   help="override every car's arrival mark (default: the scenario's)")
+    s.add_argument("--car", default="first", help="car(s) for the progressive-steps figure: an id, "
+                   "'first' or 'all' (default first)")
+    s.add_argument("--no-figures", action="store_true", help="write no PNG figures")
+    s.add_argument("--no-gif", action="store_true", help="write no GIF")
+    s.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress lines")
+
+    v = sub.add_parser("verify", help="re-run the verification of a trajectories file")
+    v.add_argument("trajectories", help="a cr-trajectories/1 file")
+    v.add_argument("--d-min", dest="d_min", type=float, help="default: the file's config, else 0.05")
+    v.add_argument("--json", action="store_true", help="print the whole report as JSON")
+    v.add_argument("--write", action="store_true", help="store the new report in the file (atomically)")
+
+    g = sub.add_parser("plot", help="(re)draw the figures and the GIF of a trajectories file")
+    g.add_argument("trajectories", help="a cr-trajectories/1 file")
+    g.add_argument("-o", "--out", help="output folder (default: the file's folder)")
+    g.add_argument("--car", default="first", help="car(s) for the progressive-steps figure")
+    g.add_argument("--no-gif", action="store_true", help="write no GIF")
+    return p
+
+
+# ------------------------------------------------------------------------------------------------------
+# configuration
+# ------------------------------------------------------------------------------------------------------
+def _load_yaml_config(path: str) -> dict[str, Any]:
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"--config {path}: file does not exist (fix: give a YAML file such as "
+                         "conf/opt/default.yaml)")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise UsageError(f"--config {path}: not valid YAML: {str(e).splitlines()[0]}") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise UsageError(f"--config {path}: expected a mapping of OptConfig fields, got {type(data).__name__}")
+    if isinstance(data.get("opt"), dict):  # a composed Hydra config with the node `opt`
+        data = data["opt"]
+    data.pop("defaults", None)
+    return data
+
+
+def build_config(args: argparse.Namespace):
+    """OptConfig from the defaults, then --config, then the explicit flags, then --set (in order)."""
+    import yaml
+
+    from cr_opt.config import OptConfig
+
+    values: dict[str, Any] = {}
+    if args.config:
+        values.update(_load_yaml_config(args.config))
+    for dest, fld in FLAG_FIELDS.items():
+        val = getattr(args, dest, None)
+        if val is not None:
+            values[fld] = val
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UsageError(f"--set {item!r}: expected KEY=VALUE (fix: e.g. --set max_iter=500)")
+        try:
+            values[key] = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError:
+            values[key] = raw
+    try:
+        return OptConfig.from_dict(values)
+    except (ValueError, TypeError) as e:
+        source = f"--config {args.config} / options" if args.config else "options"
+        raise UsageError(f"{source}: {e}") from None
+
+
+# ------------------------------------------------------------------------------------------------------
+# solve
+# ------------------------------------------------------------------------------------------------------
+def _progress_printer(quiet: bool):
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if not quiet:
+            print(f"[{time.perf_counter() - t0:7.2f} s] {msg}", flush=True)
+
+    return say
+
+
+def source_stage(result) -> str | None:
+    """Which progressive stage the final trajectories are (by identity), if any."""
+    for name, cars in result.progressive.items():
+        if cars and all(cars.get(i) is tr for i, tr in result.trajectories.items()):
+            return name
+    return None
+
+
+def input_period(result, config, stage: str | None) -> float | None:
+    """Inputs are held per finite element of Ts / elements_per_step, except for the Bezier guess."""
+    if stage == "bezier" or result.Ts is None:
+        return None
+    return float(result.Ts) / int(config.elements_per_step)
+
+
+def run_verification(scenario, trajectories, d_min: float, Ts: float | None, period: float | None):
+    from cr_opt.verify import VerifyInputError, verify
+
+    if not trajectories:
+        return None
+    try:
+        return verify(scenario, trajectories, d_min=d_min, Ts=Ts, hold_period=period)
+    except (VerifyInputError, RuntimeError) as e:
+        return {"passed": False, "min_clearance_static": None, "min_clearance_vehicles": None,
+                "max_drift": None, "bounds_ok": False, "goals_ok": False, "d_min": d_min,
+                "problems": [f"could not verify: {e}"], "error": str(e)}
+
+
+def _pick_cars(spec: str, ids: list[int]) -> list[int]:
+    if spec == "all":
+        return ids
+    if spec == "first":
+        return ids[:1]
+    try:
+        vid = int(spec)
+    except ValueError:
+        raise UsageError(f"--car {spec!r}: expected a car id, 'first' or 'all'") from None
+    if vid not in ids:
+        raise UsageError(f"--car {vid}: no such car with a trajectory (cars: {ids})")
+    return [vid]
+
+
+def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: bool = True) -> tuple[list, list]:
+    """All figures and the GIF; a failing figure is reported, not fatal. Returns (paths, warnings)."""
+    from cr_opt.animate import write_gif
+    from cr_opt.plots import plot_profiles, plot_progressive, plot_snapshots
+
+    jobs = []
+    if figures:
+        for vid in cars:
+            jobs.append((f"progressive_car{vid}.png", lambda p, v=vid: plot_progressive(data, v, p)))
+        jobs.append(("snapshots.png", lambda p: plot_snapshots(data, p)))
+        jobs.append(("profiles.png", lambda p: plot_profiles(data, p)))
+    if gif:
+        jobs.append(("animation.gif", lambda p: write_gif(data, p)))
+    written, warnings = [], []
+    for name, job in jobs:
+        try:
+            written.append(job(out / name))
+        except Exception as e:  # noqa: BLE001 - a figure must never cost the results
+            warnings.append(f"{name} not written: {type(e).__name__}: {e}")
+    return written, warnings
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    from cr_opt.strategies import StrategiesError, load_strategies
+
+    try:
+        strategies = load_strategies(args.strategies)
+    except FileNotFoundError as e:
+        raise UsageError(f"{e} (fix: give the path of a cr-strategies/1 file)") from None
+    except StrategiesError as e:
+        raise UsageError(str(e)) from None
+    config = build_config(args)
+    if args.on_arrival:
+        from dataclasses import replace
+
+        strategies = replace(strategies, scenario=strategies.scenario.with_arrival(args.on_arrival))
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"-o {out}: exists and is not a folder (fix: give a folder)")
+    cars_all = [v.id for v in strategies.scenario.vehicles]
+    cars = _pick_cars(args.car, cars_all)
+    try:
+        from cr_opt.solve import solve
+    except ImportError as e:
+        _err(f"the optimiser cr_opt.solve is not available: {e}")
+        return EXIT_FAIL
+    say = _progress_printer(args.quiet)
+    sc = strategies.scenario
+    say(f"solving {args.strategies}: scenario {sc.name}, {sc.n_vehicles} car(s), steps "
+        f"{ {i: strategies.horizon(i) for i in cars_all} }, complete={strategies.complete}")
+    t0 = time.perf_counter()
+    try:
+        result = solve(strategies, config, progress=say)
+    except (ValueError, TypeError) as e:
+        raise UsageError(f"{args.strategies}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - an internal error: one line here, the traceback in a file
+        out.mkdir(parents=True, exist_ok=True)
+        log = out / "error.log"
+        log.write_text(traceback.format_exc())
+        _err(f"internal error in the solver: {type(e).__name__}: {e} (traceback in {log})")
+        return EXIT_FAIL
+    wall = time.perf_counter() - t0
+
+    from cr_opt.plots import plot_data
+    from cr_opt.trajectories import write_trajectories
+
+    stage = source_stage(result)
+    period = input_period(result, config, stage)
+    result.verification = run_verification(result.scenario, result.trajectories, config.d_min, result.Ts, period)
+    out.mkdir(parents=True, exist_ok=True)
+    path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(), input_period=period)
+    extra = {"source_stage": stage, "wall_seconds": round(wall, 3), "strategies_file": str(args.strategies)}
+    _amend(path, extra)
+    files = [path]
+    data = plot_data(result, config.to_dict())
+    figs, warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
+                                   figures=not args.no_figures, gif=not args.no_gif)
+    files += figs
+    print_summary(result, stage, wall, files, warnings)
+    if not result.solved:
+        _err(f"the solve failed ({result.status}; see the stage table); wrote what exists to {out}")
+        return EXIT_FAIL
+    if not (result.verification or {}).get("passed", False):
+        _err(f"the trajectories do not pass verification; wrote them to {path}")
+        return EXIT_FAIL
+    return EXIT_OK
+
+
+def _amend(path: Path, extra: dict[str, Any]) -> None:
+    """Add fields to a written trajectories file (re-validated, re-written atomically)."""
+    from cr_opt.trajectories import write_trajectories
+
+    d = json.loads(path.read_text())
+    d.update(extra)
+    write_trajectories(path, d)
+
+
+# ------------------------------------------------------------------------------------------------------
+# the summary
+# ------------------------------------------------------------------------------------------------------
+def stage_table(stages: list[dict[str, Any]]) -> list[str]:
+    """Stages grouped by name, in order: solves, successes, iterations, seconds, the statuses seen."""
+    groups: dict[str, dict[str, Any]] = {}
+    for s in stages:
+        g = groups.setdefault(s["name"], {"n": 0, "ok": 0, "it": 0, "sec": 0.0, "status": [], "cars": set()})
+        g["n"] += 1
+        g["ok"] += bool(s.get("success", True))
+        g["it"] += int(s.get("iterations") or 0)
+        g["sec"] += float(s.get("seconds") or 0.0)
+        if s["status"] not in g["status"]:
+            g["status"].append(s["status"])
+        if s.get("vehicle") is not None:
+            g["cars"].add(s["vehicle"])
+    lines = [f"  {'stage':<12} {'solves':>6} {'ok':>4} {'iter':>6} {'seconds':>8}  status"]
+    for name, g in groups.items():
+        st = ", ".join(g["status"])
+        lines.append(f"  {name:<12} {g['n']:>6} {g['ok']:>4} {g['it']:>6} {g['sec']:>8.2f}  {st[:60]}")
+    tot_it = sum(g["it"] for g in groups.values())
+    tot_s = sum(g["sec"] for g in groups.values())
+    lines.append(f"  {'total':<12} {sum(g['n'] for g in groups.values()):>6} "
+                 f"{sum(g['ok'] for g in groups.values()):>4} {tot_it:>6} {tot_s:>8.2f}")
+    return lines
+
+
+def car_table(scenario, trajectories, steps: dict[int, int], verification: dict[str, Any] | None) -> list[str]:
+    per_car = (verification or {}).get("details", {}).get("per_car", {})
+    lines = [f"  {'car':>3} {'arrival':<7} {'steps':>5} {'horizon':>9} {'clear. static':>13} {'drift':>8}  goal"]
+    for v in scenario.vehicles:
+        tr = trajectories.get(v.id)
+        pc = per_car.get(str(v.id), {})
+        hz = f"{tr.end_time:7.2f} s" if tr is not None else "      n/a"
+        cl = pc.get("min_clearance_static")
+        dr = pc.get("max_drift")
+        goal = "ok" if pc.get("goal_ok") else ("n/a" if not pc else "NOT REACHED")
+        lines.append(f"  {v.id:>3} {v.on_arrival:<7} {steps.get(v.id, 0):>5} {hz:>9} "
+                     f"{'n/a' if cl is None else f'{cl:.4f} m':>13} {'n/a' if dr is None else f'{dr:.4f}':>8}  {goal}")
+    return lines
+
+
+def print_summary(result, stage: str | None, wall: float, files: list[Path], warnings: list[str]) -> None:
+    from cr_opt.verify import summary_lines
+
+    sc = result.scenario
+    steps = {i: result.strategies.horizon(i) for i in result.strategies.states}
+    print()
+    print(f"== cr-opt: {sc.name}, {sc.n_vehicles} car(s), strategies from "
+          f"{result.strategies.source.get('kind', '?')} ==")
+    Ts = f"{result.Ts:.4f} s" if result.Ts else "n/a"
+    print(f"status   {result.status}   (final trajectories from stage {stage or 'n/a'})")
+    print(f"Ts       {Ts}   wall time {wall:.2f} s")
+    print("cars")
+    for line in car_table(sc, result.trajectories, steps, result.verification):
+        print(line)
+    print("stages")
+    for line in stage_table([s.to_dict() for s in result.stages]):
+        print(line)
+    if result.verification is not None:
+        for line in summary_lines(result.verification):
+            print(line)
+    else:
+        print("verification: nothing to verify (no trajectories)")
+    for w in warnings:
+        print(f"warning: {w}")
+    print("wrote    " + "\n         ".join(str(f) for f in files))
+
+
+# ------------------------------------------------------------------------------------------------------
+# verify, plot
+# ------------------------------------------------------------------------------------------------------
+def _load(path: str):
+    from cr_opt.trajectories import TrajectoriesError, load_trajectories
+
+    try:
+        return load_trajectories(path)
+    except FileNotFoundError as e:
+        raise UsageError(f"{e} (fix: give the trajectories.json written by cr-opt solve)") from None
+    except TrajectoriesError as e:
+        raise UsageError(str(e)) from None
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    from cr_opt.trajectories import write_trajectories
+    from cr_opt.verify import summary_lines
+
+    tr = _load(args.trajectories)
+    d_min = args.d_min if args.d_min is not None else float((tr.config or {}).get("d_min", 0.05))
+    rep = run_verification(tr.scenario, tr.vehicles, d_min, tr.Ts, tr.input_hold.get("period"))
+    if rep is None:
+        print(f"{args.trajectories}: status {tr.status}, no trajectories to verify")
+        return EXIT_FAIL
+    if args.json:
+        print(json.dumps(rep, indent=1))
+    else:
+        hold = tr.input_hold.get("period")
+        print(f"{args.trajectories}: {tr.scenario.name}, status {tr.status}, Ts "
+              f"{'n/a' if tr.Ts is None else f'{tr.Ts:.4f} s'}, dt {tr.dt} s, inputs held "
+              f"{'per sample' if hold is None else f'per {hold:.4f} s'}")
+        steps = {int(v["id"]): len(v["states"]) - 1 for v in (tr.strategies or {}).get("vehicles", [])
+                 if isinstance(v, dict) and isinstance(v.get("states"), list) and "id" in v}
+        for line in car_table(tr.scenario, tr.vehicles, steps, rep):
+            print(line)
+        for line in summary_lines(rep):
+            print(line)
+    if args.write:
+        d = json.loads(Path(args.trajectories).read_text())
+        d["verification"] = rep
+        write_trajectories(args.trajectories, d)
+    return EXIT_OK if rep["passed"] else EXIT_FAIL
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from cr_opt.plots import plot_data
+
+    tr = _load(args.trajectories)
+    if not tr.vehicles:
+        raise UsageError(f"{args.trajectories}: vehicles: no trajectories to draw")
+    out = Path(args.out) if args.out else Path(args.trajectories).parent
+    cars = _pick_cars(args.car, sorted(tr.vehicles))
+    files, warnings = write_figures(plot_data(tr), out, cars, gif=not args.no_gif)
+    for w in warnings:
+        print(f"warning: {w}")
+    print("wrote " + ", ".join(str(f) for f in files))
+    return EXIT_FAIL if warnings else EXIT_OK
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return {"solve": cmd_solve, "verify": cmd_verify, "plot": cmd_plot}[args.command](args)
+    except UsageError as e:
+        _err(str(e))
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
