@@ -67,6 +67,9 @@ class Renderer:
         tiles[IS_GOAL] *= sten[None, None].astype(np.uint8)
         self._tiles_chw = tiles  # [P, 3, p, p]
         self._tiles_hwc = np.ascontiguousarray(tiles.transpose(0, 2, 3, 1))  # [P, p, p, 3]
+        self._sten = sten.astype(np.uint8)
+        goal_cells = sorted({(int(x), int(y)) for x, y in np.concatenate([core.goal_front, core.goal_back])})
+        self._goal_pix = [((H - 1 - y) * W + x, ((H - 1 - y) * p, x * p)) for x, y in goal_cells]
         self._gf = core.goal_front[:, 0] * H + core.goal_front[:, 1]
         self._gb = core.goal_back[:, 0] * H + core.goal_back[:, 1]
         self._eye = np.eye(core.n, dtype=bool)
@@ -108,11 +111,25 @@ class Renderer:
         Bn, n = state.batch, self.core.n
         W, H, p = self.core.W, self.core.H, self.ppc
         pal = self.cells(state)[:, :, self._img_cells]  # [B, n, H*W] in image order
+        rgb = PALETTE[pal].reshape(Bn, n, H, W, 3)
+        # upsample by a broadcast write into the final layout (3x faster than gathering pixel tiles)
         if self.channels_first:
-            tiles = self._tiles_chw[pal].reshape(Bn, n, H, W, 3, p, p)
-            return np.ascontiguousarray(tiles.transpose(0, 1, 4, 2, 5, 3, 6)).reshape(Bn, n, 3, H * p, W * p)
-        tiles = self._tiles_hwc[pal].reshape(Bn, n, H, W, p, p, 3)
-        return np.ascontiguousarray(tiles.transpose(0, 1, 2, 4, 3, 5, 6)).reshape(Bn, n, H * p, W * p, 3)
+            out = np.empty((Bn, n, 3, H * p, W * p), dtype=np.uint8)
+            out.reshape(Bn, n, 3, H, p, W, p)[:] = rgb.transpose(0, 1, 4, 2, 3)[:, :, :, :, None, :, None]
+        else:
+            out = np.empty((Bn, n, H * p, W * p, 3), dtype=np.uint8)
+            out.reshape(Bn, n, H, p, W, p, 3)[:] = rgb[:, :, :, None, :, None, :]
+        # goal markers can only stand on the goal cells: carve their stencil there
+        for pos, (r, c) in self._goal_pix:
+            sel = IS_GOAL[pal[:, :, pos]]
+            if sel.any():
+                if self.channels_first:
+                    block = out[:, :, :, r:r + p, c:c + p]
+                    block[sel] = block[sel] * self._sten[None]
+                else:
+                    block = out[:, :, r:r + p, c:c + p, :]
+                    block[sel] = block[sel] * self._sten[:, :, None]
+        return out
 
     def overview(self, state: GridState, index: int = 0) -> np.ndarray:
         """[H*ppc, W*ppc, 3] view of copy ``index`` with every car in its own colour (car k = slot k)."""

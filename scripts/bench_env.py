@@ -1,0 +1,99 @@
+"""Env-steps/s of the raw PettingZoo env, the wrapped env and the batched env, side by side in one run.
+
+    python scripts/bench_env.py [--scenario parking_4v] [--ppc 2 10] [--seconds 3] [--threads 1]
+
+An env-step is one simultaneous step of all cars of one copy (so N copies stepped once = N env-steps).
+Actions are uniformly random; finished episodes are reset. Targets (issue 2): the batched env at N = 256 at
+least 30x the wrapped PettingZoo env, and the raw PettingZoo env at 140 x 140 at least 1,000 env-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torchrl.envs import PettingZooWrapper
+from torchrl.envs.utils import step_mdp
+
+from cr_torchrl import parallel_env
+from cr_torchrl.envs.batched import BatchedParkingEnv
+from cr_torchrl.envs.wrap import wrap
+
+
+def timed(fn, seconds: float) -> float:
+    """Calls ``fn`` (which returns env-steps done) until ``seconds`` pass; env-steps per second."""
+    fn()  # warm up
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        steps += fn()
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_raw(scenario: str, ppc: int, seconds: float) -> float:
+    env = parallel_env(scenario, pixels_per_cell=ppc)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+
+    def run(k: int = 200) -> int:
+        for _ in range(k):
+            env.step({a: int(rng.integers(7)) for a in env.agents})
+            if not env.agents:
+                env.reset()
+        return k
+
+    return timed(run, seconds)
+
+
+def bench_torchrl(env, seconds: float, batch: int) -> float:
+    gen = torch.Generator().manual_seed(0)
+    n = env.full_action_spec["agents", "action"].shape[-1]
+    state = {"td": env.reset()}
+
+    def run(k: int = 50) -> int:
+        td = state["td"]
+        for _ in range(k):
+            td["agents", "action"] = torch.randint(0, 7, (*env.batch_size, n), generator=gen)
+            td, td_next = env.step_and_maybe_reset(td)
+            td = td_next
+        state["td"] = td
+        return k * batch
+
+    return timed(run, seconds)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="parking_4v")
+    p.add_argument("--ppc", type=int, nargs="+", default=[2, 10], help="pixels per cell (10 = 140 x 140)")
+    p.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
+    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    p.add_argument("--sizes", type=int, nargs="+", default=[64, 256], help="batched env sizes N")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    _ = step_mdp  # imported for users reading this file: step_and_maybe_reset does the step_mdp
+    print(f"scenario {args.scenario}, torch threads {args.threads}, {args.seconds:.0f} s per figure")
+    print(f"{'env':<44}{'obs':>10}{'env-steps/s':>14}{'x wrapped':>11}")
+    for ppc in args.ppc:
+        side = 14 * ppc
+        obs = f"{side}x{side}"
+        rows = []
+        raw = bench_raw(args.scenario, ppc, args.seconds)
+        rows.append(("PettingZoo env (raw)", raw))
+        pz = parallel_env(args.scenario, pixels_per_cell=ppc)
+        plain = PettingZooWrapper(pz, group_map={"agents": pz.possible_agents}, use_mask=True,
+                                  done_on_any=False, categorical_actions=True)
+        wrapped = bench_torchrl(plain, args.seconds, 1)
+        rows.append(("PettingZooWrapper(PettingZoo env)", wrapped))
+        rows.append(("ParkingWrapper (agents lookup fixed)", bench_torchrl(wrap(pz), args.seconds, 1)))
+        for n in args.sizes:
+            env = BatchedParkingEnv(args.scenario, num_envs=n, pixels_per_cell=ppc)
+            rows.append((f"BatchedParkingEnv N={n}", bench_torchrl(env, args.seconds, n)))
+        for name, v in rows:
+            print(f"{name:<44}{obs:>10}{v:>14,.0f}{v / wrapped:>10.1f}x")
+    print("targets: batched N=256 >= 30x PettingZooWrapper; raw PettingZoo env at 140x140 >= 1,000 env-steps/s")
+
+
+if __name__ == "__main__":
+    main()
