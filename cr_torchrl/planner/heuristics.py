@@ -1,0 +1,171 @@
+"""Per-car pose tables, single-car moves through the grid core, BFS distances and body-clearance tables.
+
+A car's pose is its (front, back) pair of free, 8-neighbouring cells: about a hundred in ``parking_4v``.
+Everything the search needs per car is precomputed here once, always through :class:`GridCore` (the rules
+are not re-implemented): which of the 7 actions a car can take alone from each pose (no wall block, no
+diagonal squeeze between walls), where it lands, and whether that move arrives. The BFS distance from each
+pose to a car's arrival is the per-car heuristic; the max over cars bounds the makespan, the sum bounds
+the total moves.
+
+Body clearance: the car body (``VehicleParams.body_box``) placed at ``Scenario.nominal_pose`` of every
+pose, measured exactly (``cr_opt.geometry``) against the obstacles and against a second car at every
+other pose.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cr_opt.geometry import body_polygons, polygon_distances
+from cr_opt.scenario import Pose2, Scenario
+from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
+
+UNREACHABLE = np.iinfo(np.int32).max // 4
+
+
+@dataclass
+class PoseTable:
+    """Every pose of a car on the map, and the lookups between cells and pose indices."""
+
+    front: np.ndarray  # [P, 2] int64
+    back: np.ndarray  # [P, 2]
+    lut: np.ndarray  # [W, H, 8] pose index from (back cell, heading), -1 if none
+
+    @property
+    def size(self) -> int:
+        return len(self.front)
+
+    def index(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+        """Pose indices of (front, back) arrays [..., 2] (both cells free and neighbours)."""
+        h = GridCore.heading(front, back)
+        return self.lut[back[..., 0], back[..., 1], h]
+
+    def index_of(self, pose: Pose2) -> int:
+        i = int(self.index(np.array(pose.front), np.array(pose.back)))
+        if i < 0:
+            raise ValueError(f"front {list(pose.front)} back {list(pose.back)} is not a pose on the map")
+        return i
+
+    def pose(self, i: int) -> Pose2:
+        return Pose2(front=(int(self.front[i, 0]), int(self.front[i, 1])),
+                     back=(int(self.back[i, 0]), int(self.back[i, 1])))
+
+
+def pose_table(core: GridCore) -> PoseTable:
+    from cr_torchrl.grid.rules import DIRS
+
+    W, H = core.W, core.H
+    fronts, backs = [], []
+    lut = np.full((W, H, 8), -1, dtype=np.int64)
+    for x in range(W):
+        for y in range(H):
+            b = np.array([x, y])
+            if core.wall(b):
+                continue
+            for h, d in enumerate(DIRS):
+                f = b + d
+                if core.wall(f):
+                    continue
+                lut[x, y, h] = len(fronts)
+                fronts.append(f)
+                backs.append(b)
+    return PoseTable(np.array(fronts, dtype=np.int64).reshape(-1, 2),
+                     np.array(backs, dtype=np.int64).reshape(-1, 2), lut)
+
+
+def single_car_core(core: GridCore, car: int) -> GridCore:
+    """The same rules with only car ``car`` on the map."""
+    sc = core.scenario
+    return GridCore(replace(sc, vehicles=(sc.vehicles[car],)), rewards=core.rewards, max_steps=core.max_steps)
+
+
+@dataclass
+class CarMoves:
+    """What one car can do alone, from every pose: ``legal[P, 7]``, ``target[P, 7]``, ``arrives[P, 7]``."""
+
+    legal: np.ndarray  # bool; Stop is always legal
+    target: np.ndarray  # int64 pose index after the move (the pose itself for Stop / illegal)
+    arrives: np.ndarray  # bool: the move ends on the goal (and so the car is done)
+    dist: np.ndarray  # [P] int64: fewest moves from the pose to arrival (UNREACHABLE if impossible)
+
+
+def car_moves(core: GridCore, table: PoseTable, car: int, allowed: np.ndarray | None = None) -> CarMoves:
+    """Step the car alone from every pose with every action in one batched core call.
+
+    ``allowed[P]`` (optional) masks poses a car may not enter (e.g. too close to an obstacle); moves
+    into them are illegal, which keeps the BFS distance a valid lower bound under that option.
+    """
+    one = single_car_core(core, car)
+    P = table.size
+    f = np.repeat(table.front, N_ACTIONS, axis=0)[:, None, :]  # [P*7, 1, 2]
+    b = np.repeat(table.back, N_ACTIONS, axis=0)[:, None, :]
+    act = np.tile(np.arange(N_ACTIONS), P)[:, None]
+    st = GridState(front=f, back=b, done=np.zeros((P * N_ACTIONS, 1), bool),
+                   present=np.ones((P * N_ACTIONS, 1), bool), t=np.zeros(P * N_ACTIONS, np.int64))
+    res = one.step(st, act)
+    ok = ~(res.collided[:, 0] | res.bounced[:, 0])
+    tgt = table.index(res.state.front[:, 0], res.state.back[:, 0])
+    ok &= tgt >= 0
+    tgt = np.where(ok, tgt, np.repeat(np.arange(P), N_ACTIONS))
+    if allowed is not None:
+        ok &= allowed[tgt]
+    legal = ok.reshape(P, N_ACTIONS)
+    legal[:, STOP] = True
+    target = tgt.reshape(P, N_ACTIONS)
+    target[~legal] = np.arange(P)[:, None].repeat(N_ACTIONS, 1)[~legal]
+    arrives = (res.terminated[:, 0].reshape(P, N_ACTIONS)) & legal
+    arrives[:, STOP] = False
+    return CarMoves(legal=legal, target=target, arrives=arrives, dist=_arrival_distance(legal, target, arrives))
+
+
+def _arrival_distance(legal: np.ndarray, target: np.ndarray, arrives: np.ndarray) -> np.ndarray:
+    """BFS backwards from the arriving moves: dist[p] = fewest moves from p until the car arrives."""
+    P = legal.shape[0]
+    preds: list[list[int]] = [[] for _ in range(P)]
+    for p, a in zip(*np.nonzero(legal)):
+        if a != STOP and not arrives[p, a]:
+            preds[target[p, a]].append(int(p))
+    dist = np.full(P, UNREACHABLE, dtype=np.int64)
+    queue: deque[int] = deque()
+    for p in np.nonzero(arrives.any(1))[0]:
+        dist[p] = 1
+        queue.append(int(p))
+    while queue:
+        q = queue.popleft()
+        for p in preds[q]:
+            if dist[p] == UNREACHABLE:
+                dist[p] = dist[q] + 1
+                queue.append(p)
+    return dist
+
+
+# -- body clearance ------------------------------------------------------------------------------------
+def pose_bodies(scenario: Scenario, table: PoseTable) -> np.ndarray:
+    """[P, 4, 2] car body polygons at the nominal pose of every grid pose."""
+    xs, ys, psis = zip(*(scenario.nominal_pose(table.pose(i)) for i in range(table.size)))
+    return body_polygons(scenario.vehicle, np.array(xs), np.array(ys), np.array(psis))
+
+
+@dataclass
+class Clearance:
+    """Exact body distances: ``obstacle[P]`` to the nearest obstacle, ``pair[P, P]`` between two cars."""
+
+    obstacle: np.ndarray
+    pair: np.ndarray
+
+
+def clearance_tables(scenario: Scenario, table: PoseTable) -> Clearance:
+    bodies = pose_bodies(scenario, table)
+    P = table.size
+    obs = np.full(P, np.inf)
+    for poly in scenario.obstacles:
+        obs = np.minimum(obs, polygon_distances(bodies, np.asarray(poly, float)))
+    i, j = np.triu_indices(P, k=1)
+    d = polygon_distances(bodies[i], bodies[j])
+    pair = np.full((P, P), -np.inf)
+    pair[i, j] = d
+    pair[j, i] = d
+    return Clearance(obstacle=obs, pair=pair)

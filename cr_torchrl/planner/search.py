@@ -1,0 +1,387 @@
+"""Joint-state search over the grid rules: A* on (every car's pose, arrived flags), minimising the makespan,
+then the total number of moves.
+
+A node holds one code per car: its pose index while it drives, or ``P`` once it has arrived (a ``leave``
+car is then gone, a ``stay`` car stands on its goal for good). Nodes are expanded in batches: every joint
+action of every node in the batch (the product of each car's legal single-car actions, done cars Stop)
+goes through ONE batched :meth:`GridCore.step` call, and the successors in which no car collided or
+bounced are kept. Optional constraints on top of the plain rules make plans physically plausible:
+``no_handover`` (no car enters a cell that another car leaves in the same step) and ``body_clearance``
+(the car bodies at their nominal poses keep this distance from each other and from the obstacles).
+
+Cost of a step: ``STEP_COST + (number of cars that moved)``, so that the makespan dominates and the total
+moves break ties. The heuristic is ``STEP_COST * max_i d_i + sum_i d_i`` with ``d_i`` the BFS distance of
+car ``i`` alone to its arrival: admissible and consistent, so the first goal popped is optimal. A quick
+weighted-A* pass first gives an incumbent (used for pruning, and returned, marked not proven optimal, if
+the optimal search runs out of budget).
+"""
+
+from __future__ import annotations
+
+import heapq
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cr_opt.scenario import Pose2, Scenario, load_scenario
+from cr_opt.strategies import Strategies
+from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
+from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, clearance_tables, pose_table
+
+STEP_COST = 1 << 20  # > any number of moves in a plan, so the makespan is compared first
+MAX_CARS = 6  # 7^6 joint actions per node is the most one batched expansion handles comfortably
+
+
+@dataclass
+class PlanResult:
+    """``status``: ``optimal`` (proven), ``feasible`` (a plan, budget ran out before the proof),
+    ``no_solution`` (proven: the whole reachable joint space was searched) or ``budget`` (no plan found
+    within the budget, not proven impossible)."""
+
+    status: str
+    strategies: Strategies | None
+    makespan: int | None
+    total_moves: int | None
+    expanded: int
+    generated: int
+    seconds: float
+    options: dict[str, Any] = field(default_factory=dict)
+    reason: str = ""
+
+    @property
+    def optimal(self) -> bool:
+        return self.status == "optimal"
+
+    @property
+    def found(self) -> bool:
+        return self.strategies is not None
+
+    def summary(self) -> str:
+        if self.found:
+            s = (f"{self.status}: makespan {self.makespan}, {self.total_moves} moves, "
+                 f"{self.expanded} nodes expanded in {self.seconds:.2f} s")
+            steps = ", ".join(f"car {vid}: {self.strategies.horizon(vid)}" for vid in self.strategies.states)
+            return f"{s} ({steps} steps)"
+        return f"{self.status}: {self.reason} ({self.expanded} nodes expanded in {self.seconds:.2f} s)"
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+class JointSearch:
+    """The joint state space of a scenario and its batched expansion through the grid core."""
+
+    def __init__(self, scenario: Scenario, no_handover: bool = True, body_clearance: float = 0.3,
+                 obstacle_clearance: float | None = None):
+        self.clearance, self.obstacle_clearance = check_clearances(body_clearance, obstacle_clearance)
+        self.scenario = scenario
+        self.no_handover = bool(no_handover)
+        self.core = GridCore(scenario, max_steps=np.iinfo(np.int32).max)
+        self.n = n = self.core.n
+        if n > MAX_CARS:
+            raise ValueError(f"the planner handles at most {MAX_CARS} cars; {scenario.name} has {n}")
+        self.table = pose_table(self.core)
+        self.P = P = self.table.size
+        on = self.clearance > 0 or self.obstacle_clearance > 0
+        self.tables = clearance_tables(scenario, self.table) if on else None
+        allowed = self.tables.obstacle >= self.obstacle_clearance if self.tables is not None else None
+        self.moves = [car_moves(self.core, self.table, i, allowed) for i in range(n)]
+        # legal[i]: [P + 1, 7]; the last row is an arrived car, which only "stops"
+        self.legal = [np.vstack([m.legal, np.eye(1, N_ACTIONS, STOP, dtype=bool)]) for m in self.moves]
+        self.dist = np.stack([np.append(m.dist, 0) for m in self.moves])  # [n, P + 1]
+        self.joint = np.stack(np.meshgrid(*[np.arange(N_ACTIONS)] * n, indexing="ij"), -1).reshape(-1, n)
+        self.radix = (P + 1) ** np.arange(n, dtype=np.int64)
+        self.goal_key = int(P * self.radix.sum())
+        self.start = np.array([self.table.index_of(v.start) for v in scenario.vehicles], dtype=np.int64)
+        self.goal_pose = np.array([self.table.index_of(v.goal) for v in scenario.vehicles], dtype=np.int64)
+        self._car = np.arange(n)
+        self._pair = np.triu_indices(n, k=1)
+
+    # -- codes ---------------------------------------------------------------------------------------
+    def key(self, codes: np.ndarray) -> np.ndarray:
+        return codes @ self.radix
+
+    def decode(self, key: int) -> np.ndarray:
+        return (key // self.radix) % (self.P + 1)
+
+    def heuristic(self, codes: np.ndarray) -> np.ndarray:
+        d = self.dist[self._car, codes]  # [K, n]
+        return STEP_COST * d.max(-1) + d.sum(-1)
+
+    def grid_state(self, codes: np.ndarray) -> GridState:
+        """GridState [K, n] of a batch of codes (arrived cars on their goal, present only under stay)."""
+        done = codes == self.P
+        pose = np.where(done, self.goal_pose, codes)
+        return GridState(front=self.table.front[pose], back=self.table.back[pose], done=done,
+                         present=~done | self.core.stay, t=np.zeros(len(codes), np.int64))
+
+    def start_problem(self) -> str:
+        """Why the start itself breaks the options ('' if it does not)."""
+        if self.tables is None:
+            return ""
+        s = self.start
+        for i in range(self.n):
+            d = self.tables.obstacle[s[i]]
+            if d < self.obstacle_clearance:
+                return (f"car {self.scenario.vehicles[i].id} starts {d:.2f} m from an obstacle, below the "
+                        f"obstacle clearance {self.obstacle_clearance} m (use a smaller --obstacle-clearance)")
+        for i, j in zip(*self._pair):
+            d = self.tables.pair[s[i], s[j]]
+            if d < self.clearance:
+                return (f"cars {self.scenario.vehicles[i].id} and {self.scenario.vehicles[j].id} start {d:.2f} m "
+                        f"apart, below the body clearance {self.clearance} m (use a smaller --body-clearance)")
+        return ""
+
+    # -- expansion -----------------------------------------------------------------------------------
+    def expand(self, codes: np.ndarray):
+        """All legal successors of a batch of nodes [K, n] -> (parent row, child codes, moves) arrays."""
+        mask = np.ones((len(codes), len(self.joint)), dtype=bool)
+        for i in range(self.n):
+            mask &= self.legal[i][codes[:, i]][:, self.joint[:, i]]
+        rows, cols = np.nonzero(mask)
+        acts = self.joint[cols]
+        state = self.grid_state(codes[rows])
+        res = self.core.step(state, acts)
+        ok = ~(res.collided | res.bounced).any(-1)
+        moving = res.active & (acts != STOP)
+        nf, nb = res.state.front, res.state.back
+        if self.no_handover:
+            ok &= ~handover(state.front, state.back, nf, nb, moving)
+        new_pose = self.table.index(nf, nb)
+        if self.tables is not None:
+            shown = res.state.present | res.terminated
+            ok &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance, self._pair)
+        child = np.where(res.state.done, self.P, new_pose)
+        return rows[ok], child[ok], moving[ok].sum(-1)
+
+
+def handover(front0, back0, front1, back1, moving) -> np.ndarray:
+    """[B]: some car enters a cell that another car leaves in the same step."""
+    old = np.stack([front0, back0], -2)  # [B, n, 2, 2]
+    new = np.stack([front1, back1], -2)
+    eq = (new[:, :, :, None, None, :] == old[:, None, None, :, :, :]).all(-1)  # [B, i, k, j, l]: new_ik == old_jl
+    n = front0.shape[1]
+    same = np.eye(n, dtype=bool)
+    own = (new[:, :, :, None, :] == old[:, :, None, :, :]).all(-1)  # [B, n, k, l]: new_ik == old_il, same car
+    enter = ~own.any(-1) & moving[..., None]  # [B, n, 2]: new cell k of car i was not its own
+    leave = ~own.any(-2) & moving[..., None]  # [B, n, 2]: old cell l of car j is not kept
+    hit = eq & enter[:, :, :, None, None] & leave[:, None, None, :, :] & ~same[None, :, None, :, None]
+    return hit.any((1, 2, 3, 4))
+
+
+def check_clearances(body_clearance: float, obstacle_clearance: float | None) -> tuple[float, float]:
+    """(car-car, car-obstacle) clearances in metres; ``obstacle_clearance=None`` takes ``body_clearance``."""
+    obstacle_clearance = body_clearance if obstacle_clearance is None else obstacle_clearance
+    for name, v in (("body_clearance", body_clearance), ("obstacle_clearance", obstacle_clearance)):
+        if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a distance >= 0 in metres, got {v!r}")
+    return float(body_clearance), float(obstacle_clearance)
+
+
+def clearance_ok(tables, pose: np.ndarray, shown: np.ndarray, clearance: float, obstacle_clearance: float,
+                 pair) -> np.ndarray:
+    """[B]: every car on the map keeps ``obstacle_clearance`` from the obstacles and ``clearance`` from
+    every other car."""
+    ok = ((tables.obstacle[pose] >= obstacle_clearance) | ~shown).all(-1)
+    i, j = pair
+    if len(i):
+        ok &= ((tables.pair[pose[:, i], pose[:, j]] >= clearance) | ~shown[:, i] | ~shown[:, j]).all(-1)
+    return ok
+
+
+class _Nodes:
+    """Growing arrays of search nodes."""
+
+    def __init__(self, n: int, cap: int = 1 << 14):
+        self.codes = np.zeros((cap, n), np.int64)
+        self.g = np.zeros(cap, np.int64)
+        self.parent = np.zeros(cap, np.int64)
+        self.size = 0
+
+    def add(self, codes: np.ndarray, g: np.ndarray, parent: np.ndarray) -> np.ndarray:
+        m = len(codes)
+        while self.size + m > len(self.g):
+            self.codes = np.concatenate([self.codes, np.zeros_like(self.codes)])
+            self.g = np.concatenate([self.g, np.zeros_like(self.g)])
+            self.parent = np.concatenate([self.parent, np.zeros_like(self.parent)])
+        ids = np.arange(self.size, self.size + m)
+        self.codes[ids], self.g[ids], self.parent[ids] = codes, g, parent
+        self.size += m
+        return ids
+
+    def path(self, node: int) -> list[np.ndarray]:
+        out = []
+        while node >= 0:
+            out.append(self.codes[node].copy())
+            node = int(self.parent[node])
+        return out[::-1]
+
+
+@dataclass
+class _Outcome:
+    path: list[np.ndarray] | None  # codes per step
+    cost: int | None
+    exhausted: bool  # the open list ran empty: everything below the bound was searched
+    expanded: int
+    generated: int
+
+
+def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bound: int | None,
+           batch: int, first_goal: bool, progress: Callable[[dict], None] | None) -> _Outcome:
+    """(Weighted) A*. ``bound``: prune nodes whose f is not below it. ``first_goal``: stop at the first
+    goal generated (greedy), instead of the first goal popped (optimal with weight 1)."""
+    nodes = _Nodes(js.n)
+    start = js.start[None]
+    (root,) = nodes.add(start, np.zeros(1, np.int64), np.full(1, -1))
+    best_g: dict[int, int] = {int(js.key(start)[0]): 0}
+    h0 = int(js.heuristic(start)[0])
+    heap: list[tuple[float, int, int]] = [(weight * h0, h0, int(root))]
+    expanded = generated = 0
+    last_report = time.monotonic()
+    while heap:
+        if expanded >= node_budget or time.monotonic() > deadline:
+            return _Outcome(None, None, False, expanded, generated)
+        f0 = heap[0][0]
+        take = []
+        while heap and heap[0][0] == f0 and len(take) < batch:
+            _, _, nid = heapq.heappop(heap)
+            key = int(js.key(nodes.codes[nid]))
+            if nodes.g[nid] > best_g.get(key, nodes.g[nid]):
+                continue  # a better path to this state was found after this entry was pushed
+            if key == js.goal_key:
+                return _Outcome(nodes.path(nid), int(nodes.g[nid]), False, expanded, generated)
+            take.append(nid)
+        if not take:
+            continue
+        ids = np.array(take)
+        expanded += len(ids)
+        rows, child, nmov = js.expand(nodes.codes[ids])
+        generated += len(rows)
+        if not len(rows):
+            continue
+        g = nodes.g[ids][rows] + STEP_COST + nmov
+        keys = js.key(child)
+        order = np.lexsort((g, keys))  # per key, the cheapest first
+        keys, g, child, par = keys[order], g[order], child[order], ids[rows][order]
+        first = np.ones(len(keys), bool)
+        first[1:] = keys[1:] != keys[:-1]
+        keys, g, child, par = keys[first], g[first], child[first], par[first]
+        h = js.heuristic(child)
+        f = g + weight * h
+        if bound is not None:
+            keep = f < bound
+            keys, g, child, par, h, f = keys[keep], g[keep], child[keep], par[keep], h[keep], f[keep]
+        fresh = np.zeros(len(keys), bool)
+        kl, gl = keys.tolist(), g.tolist()
+        for m in range(len(kl)):
+            old = best_g.get(kl[m])
+            if old is None or gl[m] < old:
+                best_g[kl[m]] = gl[m]
+                fresh[m] = True
+        if not fresh.any():
+            continue
+        new_ids = nodes.add(child[fresh], g[fresh], par[fresh])
+        if first_goal:
+            at_goal = np.nonzero(keys[fresh] == js.goal_key)[0]
+            if len(at_goal):
+                nid = int(new_ids[at_goal[0]])
+                return _Outcome(nodes.path(nid), int(nodes.g[nid]), False, expanded, generated)
+        for fv, hv, nid in zip(f[fresh].tolist(), h[fresh].tolist(), new_ids.tolist()):
+            heapq.heappush(heap, (fv, hv, nid))
+        if progress is not None and time.monotonic() - last_report > 1.0:
+            last_report = time.monotonic()
+            progress({"expanded": expanded, "generated": generated, "open": len(heap),
+                      "f_makespan": int(f0 // STEP_COST), "weight": weight})
+    return _Outcome(None, None, True, expanded, generated)
+
+
+def _strategies(js: JointSearch, path: list[np.ndarray], source: dict) -> Strategies:
+    sc = js.scenario
+    states: dict[int, list[Pose2]] = {}
+    for i, v in enumerate(sc.vehicles):
+        seq = []
+        for codes in path:
+            if codes[i] == js.P:
+                seq.append(v.goal)
+                break
+            seq.append(js.table.pose(int(codes[i])))
+        states[v.id] = seq
+    arrived = {v.id: bool(path[-1][i] == js.P) for i, v in enumerate(sc.vehicles)}
+    return Strategies(scenario=sc, states=states, arrived=arrived, source=source)
+
+
+def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, body_clearance: float = 0.3,
+         obstacle_clearance: float | None = None, time_budget_s: float = 60.0, node_budget: int = 2_000_000,
+         batch: int = 64, greedy_share: float = 0.2, progress: Callable[[dict], None] | None = None) -> PlanResult:
+    """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
+
+    ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
+    at most ``greedy_share`` of the budget first finds some plan; A* then proves (or improves) it. Returns
+    the best plan found, with ``status`` telling whether it is proven optimal.
+    """
+    t0 = time.monotonic()
+    sc = load_scenario(scenario)
+    car_gap, obs_gap = check_clearances(body_clearance, obstacle_clearance)
+    options = {"no_handover": bool(no_handover), "body_clearance": car_gap, "obstacle_clearance": obs_gap,
+               "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
+    js = JointSearch(sc, no_handover=no_handover, body_clearance=car_gap, obstacle_clearance=obs_gap)
+    deadline = t0 + time_budget_s
+
+    def result(status, path=None, cost=None, expanded=0, generated=0, reason=""):
+        seconds = time.monotonic() - t0
+        strat = None
+        makespan = moves = None
+        if path is not None:
+            makespan, moves = cost // STEP_COST, cost % STEP_COST
+            source = {"kind": "planner", "optimal": status == "optimal", "status": status,
+                      "makespan": int(makespan), "total_moves": int(moves), "expanded": int(expanded),
+                      "generated": int(generated), "seconds": round(seconds, 3), "options": options,
+                      "commit": git_commit()}
+            strat = _strategies(js, path, source)
+        return PlanResult(status=status, strategies=strat, makespan=None if makespan is None else int(makespan),
+                          total_moves=None if moves is None else int(moves), expanded=int(expanded),
+                          generated=int(generated), seconds=seconds, options=options, reason=reason)
+
+    for i, v in enumerate(sc.vehicles):
+        if js.dist[i, js.start[i]] >= UNREACHABLE:
+            extra = "" if js.tables is None and not no_handover else " under the chosen options"
+            return result("no_solution", reason=f"car {v.id} cannot reach its goal even alone{extra}")
+    why = js.start_problem()
+    if why:
+        return result("no_solution", reason=why)
+
+    # 1. a quick plan (weighted A*, first goal generated) as incumbent and fallback
+    g_out = _astar(js, weight=4.0, deadline=t0 + greedy_share * time_budget_s,
+                   node_budget=max(1, int(greedy_share * node_budget)), bound=None, batch=batch,
+                   first_goal=True, progress=progress)
+    if g_out.exhausted:  # the whole reachable joint space was searched without reaching the goal
+        return result("no_solution", expanded=g_out.expanded, generated=g_out.generated,
+                      reason="no joint plan exists: every reachable joint state was searched")
+    # 2. A*, pruned by the incumbent
+    a_out = _astar(js, weight=1.0, deadline=deadline, node_budget=node_budget - g_out.expanded,
+                   bound=g_out.cost, batch=batch, first_goal=False, progress=progress)
+    expanded, generated = g_out.expanded + a_out.expanded, g_out.generated + a_out.generated
+    if a_out.path is not None:
+        return result("optimal", a_out.path, a_out.cost, expanded, generated)
+    if a_out.exhausted:
+        if g_out.path is not None:  # nothing cheaper than the incumbent exists
+            return result("optimal", g_out.path, g_out.cost, expanded, generated)
+        return result("no_solution", expanded=expanded, generated=generated,
+                      reason="no joint plan exists: every reachable joint state was searched")
+    if g_out.path is not None:
+        return result("feasible", g_out.path, g_out.cost, expanded, generated,
+                      reason="budget ran out before optimality was proven")
+    return result("budget", expanded=expanded, generated=generated,
+                  reason=f"no plan found within the budget ({time_budget_s:g} s, {node_budget} nodes); "
+                         "not proven impossible (raise --budget)")
