@@ -205,6 +205,20 @@ def draw_path(ax, scenario: Scenario, tr: CarTrajectory, step_time: float | None
         ax.plot(x, y, "o", ms=3.2, color=dark, zorder=4.3)
 
 
+def _pose_groups(tr: CarTrajectory, ks: list[int], tol: float = 0.6) -> list[tuple[int, int]]:
+    """Runs of consecutive steps (j0, j1) at which the car stands (nearly) still, to label them once."""
+    groups: list[tuple[int, int]] = []
+    for j, k in enumerate(ks):
+        if groups:
+            k0 = ks[groups[-1][0]]
+            if (math.hypot(tr.x[k] - tr.x[k0], tr.y[k] - tr.y[k0]) < tol
+                    and abs(tr.psi[k] - tr.psi[k0]) < 0.05):
+                groups[-1] = (groups[-1][0], j)
+                continue
+        groups.append((j, j))
+    return groups
+
+
 def _region(scenario: Scenario, trs: list[CarTrajectory], states: list[Pose2], pad: float = 3.0):
     """A view box around a car's squares and paths, at least the lot's aisle-wide extent."""
     L = scenario.cell_size
@@ -262,9 +276,11 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
             for k in sorted(set(extra) - set(ks)):
                 draw_car(ax, sc, vid, tr.x[k], tr.y[k], tr.psi[k], fill=False, alpha=0.35, lw=0.5, zorder=2.5,
                          arrow=False)
-            for j, k in enumerate(ks):
-                draw_car(ax, sc, vid, tr.x[k], tr.y[k], tr.psi[k], alpha=0.2 + 0.65 * (j in (0, len(ks) - 1)),
-                         lw=0.8, zorder=3 + 0.01 * j, label=str(j), arrow=False)
+            for n_g, (j0, j1) in enumerate(_pose_groups(tr, ks)):
+                k = ks[j1]
+                first_last = j0 == 0 or j1 == len(ks) - 1
+                draw_car(ax, sc, vid, tr.x[k], tr.y[k], tr.psi[k], alpha=0.2 + 0.65 * first_last, lw=0.8,
+                         zorder=3 + 0.01 * n_g, label=str(j0) if j0 == j1 else f"{j0}-{j1}", arrow=False)
             draw_path(ax, sc, tr, None, lw=1.2)
         set_view(ax, box)
         ax.set_title(f"({letters[n]}) {title}", fontsize=10)
