@@ -54,6 +54,23 @@ def reverse_action(a):
     return (7 - np.asarray(a)) % 7
 
 
+def heading_index(front: np.ndarray, back: np.ndarray) -> np.ndarray:
+    """Heading in multiples of pi/4 from the back cell to the front cell."""
+    d = front - back
+    return _HEADING_LUT[d[..., 0] + 1, d[..., 1] + 1]
+
+
+def apply_action(front: np.ndarray, back: np.ndarray, action) -> tuple[np.ndarray, np.ndarray]:
+    """Kinematics of one action, ignoring walls and other cars: the new (front, back) cells."""
+    action = np.asarray(action)
+    h = heading_index(front, back)
+    d = DIRS[(h + TURN[action]) % 8]
+    move = MOVE[action][..., None]
+    nf = np.where(move > 0, front + d, np.where(move < 0, back, front))
+    nb = np.where(move > 0, front, np.where(move < 0, back - d, back))
+    return nf, nb
+
+
 @dataclass(frozen=True)
 class Rewards:
     """Reward weights (the paper's by default) and the distance term. ``scale`` multiplies the total."""
@@ -152,19 +169,8 @@ class GridCore:
             t=np.zeros(batch, dtype=np.int64),
         )
 
-    @staticmethod
-    def heading(front: np.ndarray, back: np.ndarray) -> np.ndarray:
-        d = front - back
-        return _HEADING_LUT[d[..., 0] + 1, d[..., 1] + 1]
-
-    def apply(self, front: np.ndarray, back: np.ndarray, action: np.ndarray):
-        """Kinematics of one action, ignoring walls and other cars: the new (front, back)."""
-        h = self.heading(front, back)
-        d = DIRS[(h + TURN[action]) % 8]
-        move = MOVE[action][..., None]
-        nf = np.where(move > 0, front + d, np.where(move < 0, back, front))
-        nb = np.where(move > 0, front, np.where(move < 0, back - d, back))
-        return nf, nb
+    heading = staticmethod(heading_index)
+    apply = staticmethod(apply_action)
 
     def colliding(self, front: np.ndarray, back: np.ndarray, present: np.ndarray) -> np.ndarray:
         """[B, n]: car i shares a cell with another present car, or is X-crossed (by a car or walls)."""
