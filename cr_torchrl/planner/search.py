@@ -153,31 +153,32 @@ class JointSearch:
         acts = self.joint[cols]
         state = self.grid_state(codes[rows])
         res = self.core.step(state, acts)
-        ok = ~(res.collided | res.bounced).any(-1)
-        moving = res.active & (acts != STOP)
-        nf, nb = res.state.front, res.state.back
+        ok = np.nonzero(~(res.collided | res.bounced).any(-1))[0]  # the collision-free joint moves
+        moving = (res.active & (acts != STOP))[ok]
+        nf, nb = res.state.front[ok], res.state.back[ok]
+        keep = np.ones(len(ok), bool)
         if self.no_handover:
-            ok &= ~handover(state.front, state.back, nf, nb, moving)
+            keep &= ~handover(state.front[ok], state.back[ok], nf, nb, moving)
         new_pose = self.table.index(nf, nb)
         if self.tables is not None:
-            shown = res.state.present | res.terminated
-            ok &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance, self._pair)
-        child = np.where(res.state.done, self.P, new_pose)
-        return rows[ok], child[ok], moving[ok].sum(-1)
+            shown = (res.state.present | res.terminated)[ok]
+            keep &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance, self._pair)
+        child = np.where(res.state.done[ok], self.P, new_pose)
+        return rows[ok][keep], child[keep], moving[keep].sum(-1)
 
 
 def handover(front0, back0, front1, back1, moving) -> np.ndarray:
     """[B]: some car enters a cell that another car leaves in the same step."""
-    old = np.stack([front0, back0], -2)  # [B, n, 2, 2]
-    new = np.stack([front1, back1], -2)
-    eq = (new[:, :, :, None, None, :] == old[:, None, None, :, :, :]).all(-1)  # [B, i, k, j, l]: new_ik == old_jl
+    span = int(max(front0.max(initial=0), back0.max(initial=0), front1.max(initial=0), back1.max(initial=0))) + 2
+    old = np.stack([front0, back0], -2) @ np.array([span, 1])  # [B, n, 2] cell ids
+    new = np.stack([front1, back1], -2) @ np.array([span, 1])
+    own = new[:, :, :, None] == old[:, :, None, :]  # [B, n, k, l]: new cell k of a car is its old cell l
+    enter = np.where(~own.any(-1) & moving[..., None], new, -1)  # [B, n, 2]: cells entered, else -1
+    leave = np.where(~own.any(-2) & moving[..., None], old, -2)  # cells left, else -2
     n = front0.shape[1]
-    same = np.eye(n, dtype=bool)
-    own = (new[:, :, :, None, :] == old[:, :, None, :, :]).all(-1)  # [B, n, k, l]: new_ik == old_il, same car
-    enter = ~own.any(-1) & moving[..., None]  # [B, n, 2]: new cell k of car i was not its own
-    leave = ~own.any(-2) & moving[..., None]  # [B, n, 2]: old cell l of car j is not kept
-    hit = eq & enter[:, :, :, None, None] & leave[:, None, None, :, :] & ~same[None, :, None, :, None]
-    return hit.any((1, 2, 3, 4))
+    hit = enter[:, :, :, None, None] == leave[:, None, None, :, :]  # [B, i, k, j, l]
+    hit &= ~np.eye(n, dtype=bool)[None, :, None, :, None]
+    return hit.reshape(len(hit), -1).any(-1)
 
 
 def check_clearances(body_clearance: float, obstacle_clearance: float | None) -> tuple[float, float]:
