@@ -191,10 +191,11 @@ def _pick_cars(spec: str, ids: list[int]) -> list[int]:
     return [vid]
 
 
-def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: bool = True) -> tuple[list, list]:
+def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: bool = True,
+                  d_min: float = 0.05) -> tuple[list, list]:
     """All figures and the GIF; a failing figure is reported, not fatal. Returns (paths, warnings)."""
     from cr_opt.animate import write_gif
-    from cr_opt.plots import plot_profiles, plot_progressive, plot_snapshots
+    from cr_opt.plots import plot_clearance, plot_profiles, plot_progressive, plot_snapshots
 
     jobs = []
     if figures:
@@ -202,6 +203,7 @@ def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: b
             jobs.append((f"progressive_car{vid}.png", lambda p, v=vid: plot_progressive(data, v, p)))
         jobs.append(("snapshots.png", lambda p: plot_snapshots(data, p)))
         jobs.append(("profiles.png", lambda p: plot_profiles(data, p)))
+        jobs.append(("clearance.png", lambda p: plot_clearance(data, p, d_min)))
     if gif:
         jobs.append(("animation.gif", lambda p: write_gif(data, p)))
     written, warnings = [], []
@@ -267,7 +269,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     files = [path]
     data = plot_data(result, config.to_dict())
     figs, warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
-                                   figures=not args.no_figures, gif=not args.no_gif)
+                                   figures=not args.no_figures, gif=not args.no_gif, d_min=config.d_min)
     files += figs
     print_summary(result, stage, wall, files, warnings)
     if not result.solved:
@@ -409,7 +411,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.trajectories}: vehicles: no trajectories to draw")
     out = Path(args.out) if args.out else Path(args.trajectories).parent
     cars = _pick_cars(args.car, sorted(tr.vehicles))
-    files, warnings = write_figures(plot_data(tr), out, cars, gif=not args.no_gif)
+    d_min = float((tr.config or {}).get("d_min", 0.05))
+    files, warnings = write_figures(plot_data(tr), out, cars, gif=not args.no_gif, d_min=d_min)
     for w in warnings:
         print(f"warning: {w}")
     print("wrote " + ", ".join(str(f) for f in files))

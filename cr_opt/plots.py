@@ -422,3 +422,45 @@ def plot_profiles(data: PlotData, path: str | Path) -> Path:
     axes[-1].set_xlim(0, max(T, 1e-6))
     fig.suptitle(f"{sc.name}: states and inputs (dashed: limits)", fontsize=11)
     return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------------------------
+# verification: clearance over time
+# ------------------------------------------------------------------------------------------------------
+PAIR_STYLES = ("-", "--", "-.", ":")
+
+
+def plot_clearance(data: PlotData, path: str | Path, d_min: float = 0.05, ymax: float = 1.5) -> Path:
+    """Exact clearances over time: each car to the nearest obstacle, and each pair of cars (while both are on
+    the lot, under the stay/leave rules), with d_min; values below d_min - 1e-3 are marked red."""
+    from cr_opt.verify import clearance_series
+
+    sc = data.scenario
+    static, pairs = clearance_series(sc, data.trajectories)
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True, constrained_layout=True)
+    panels = ((axes[0], "car to obstacles [m]", [(f"car {i}", car_color(sc, i), "-", *static[i])
+                                                 for i in sorted(static)]),
+              (axes[1], "car to car [m]", [(f"cars {i}-{j}", car_color(sc, i), PAIR_STYLES[n % 4], *pairs[(i, j)])
+                                           for n, (i, j) in enumerate(sorted(pairs))]))
+    for ax, label, rows in panels:
+        ax.axhspan(-1.0, d_min, color="#f2d7d5", zorder=0)
+        ax.axhline(d_min, color="#c0392b", lw=0.9, ls="--", zorder=1, label=f"d_min = {d_min:g} m")
+        lo = 0.0
+        for name, color, ls, t, d in rows:
+            ax.plot(t, d, color=color, ls=ls, lw=1.4, label=f"{name} (min {np.min(d):.3f})", zorder=2)
+            bad = d < d_min - 1e-3
+            if bad.any():
+                ax.plot(t[bad], d[bad], "o", ms=3, color="#c0392b", zorder=3)
+            lo = min(lo, float(np.min(d)))
+        ax.set_ylim(min(-0.05, lo - 0.05), ymax)
+        ax.set_ylabel(label, fontsize=9)
+        ax.grid(alpha=0.25, lw=0.5)
+        ax.tick_params(labelsize=8)
+        if rows:
+            ax.legend(fontsize=7, loc="upper right", ncol=2, framealpha=0.9)
+        else:
+            ax.text(0.5, 0.5, "no pairs of cars", transform=ax.transAxes, ha="center", va="center")
+    axes[-1].set_xlabel("t [s]", fontsize=9)
+    axes[-1].set_xlim(0, max(data.end_time(), 1e-6))
+    fig.suptitle(f"{sc.name}: exact clearances (clipped at {ymax:g} m; red dots: below d_min - 1e-3)", fontsize=10)
+    return _save(fig, path)

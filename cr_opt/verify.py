@@ -152,6 +152,35 @@ def vehicle_clearance(scenario: Scenario, trajs: Mapping[int, CarTrajectory], th
     return worst, pairs, violations
 
 
+def clearance_series(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Iterable[CarTrajectory]):
+    """Clearance over time, for plots: ({car: (t, min distance to any obstacle)},
+    {(i, j): (t, car-car distance)} at the common times under the stay/leave rules)."""
+    trajs = _as_mapping(trajectories)
+    obstacles = [np.asarray(p, float) for p in scenario.obstacles]
+    static = {}
+    for vid, tr in trajs.items():
+        bodies = body_polygons(scenario.vehicle, tr.x, tr.y, tr.psi)
+        d = np.full(len(tr.t), np.inf)
+        for poly in obstacles:
+            d = np.minimum(d, polygon_distances(bodies, poly))
+        static[vid] = (np.asarray(tr.t), d)
+    marks = {v.id: v.on_arrival for v in scenario.vehicles}
+    ids = sorted(trajs)
+    t_all = np.unique(np.concatenate([trajs[i].t for i in ids]))
+    pairs = {}
+    for a_i, i in enumerate(ids):
+        for j in ids[a_i + 1:]:
+            ti, tj = trajs[i], trajs[j]
+            m = (((t_all <= ti.t[-1] + 1e-9) | (marks[i] == "stay"))
+                 & ((t_all <= tj.t[-1] + 1e-9) | (marks[j] == "stay")))
+            t = t_all[m]
+            if t.size:
+                d = polygon_distances(body_polygons(scenario.vehicle, *_pose_at(ti, t)),
+                                      body_polygons(scenario.vehicle, *_pose_at(tj, t)))
+                pairs[(i, j)] = (t, d)
+    return static, pairs
+
+
 # ------------------------------------------------------------------------------------------------------
 # bounds
 # ------------------------------------------------------------------------------------------------------

@@ -77,7 +77,7 @@ def test_solve_writes_everything_and_passes(monkeypatch, strategies_file, tmp_pa
     assert rc == 0, text
     names = {p.name for p in out.iterdir()}
     assert names == {"trajectories.json", "progressive_car0.png", "progressive_car1.png", "snapshots.png",
-                     "profiles.png", "animation.gif"}
+                     "profiles.png", "clearance.png", "animation.gif"}
     for n in names - {"trajectories.json", "animation.gif"}:
         with Image.open(out / n) as im:
             assert im.format == "PNG" and im.width > 600
@@ -235,7 +235,7 @@ def test_verify_and_plot_commands(monkeypatch, strategies_file, tmp_path, capsys
     assert main(["solve", str(strategies_file), "-o", str(out), "--no-figures", "--no-gif", "-q"]) == 0
     assert main(["plot", str(f), "-o", str(tmp_path / "figs"), "--no-gif"]) == 0
     assert {p.name for p in (tmp_path / "figs").iterdir()} == {"progressive_car0.png", "snapshots.png",
-                                                                "profiles.png"}
+                                                                "profiles.png", "clearance.png"}
 
 
 def test_python_dash_m(monkeypatch, strategies_file, tmp_path):

@@ -8,7 +8,7 @@ import pytest
 
 from cr_opt.result import CarTrajectory
 from cr_opt.synthetic import car, lane_scenario, parked, simulate, straight_drive
-from cr_opt.verify import VerifyInputError, integrate_inputs, summary_lines, verify
+from cr_opt.verify import VerifyInputError, clearance_series, integrate_inputs, summary_lines, verify
 
 # lane 1 (y = 3.75) eastbound, lane 2 (y = 6.25) westbound
 EAST = car(0, ((2, 1), (1, 1)), ((9, 1), (8, 1)))
@@ -218,3 +218,15 @@ def test_inputs_held_per_element_off_the_sample_grid():
     sc = lane_scenario([EAST, WEST])
     rep = verify(sc, [tr], Ts=2.75, hold_period=h)
     assert rep["details"]["per_car"]["0"]["dynamics"]["max_drift"] < 1e-6
+
+
+def test_clearance_series_matches_the_report():
+    blocker = car(1, ((7, 1), (6, 1)), ((7, 1), (6, 1)), on_arrival="stay")
+    sc = lane_scenario([EAST, blocker])
+    trajs = [east_drive(), parked(1, (16.25, 3.75, 0.0), T=1.0)]
+    static, pairs = clearance_series(sc, trajs)
+    rep = verify(sc, trajs, Ts=2.0)
+    assert min(d.min() for _, d in static.values()) == pytest.approx(rep["min_clearance_static"], abs=1e-6)
+    t, d = pairs[(0, 1)]
+    assert t[-1] == pytest.approx(east_drive().t[-1])  # the stay car is compared until the end
+    assert d.min() == pytest.approx(rep["min_clearance_vehicles"], abs=1e-6)
