@@ -215,6 +215,21 @@ def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: b
     return written, warnings
 
 
+def _name_car_and_step(e: Exception, path: str) -> str:
+    """A strategies error, with 'car <id>, step <k>' spelled out when the field is vehicles[i].states[k]."""
+    import re
+
+    msg = str(e)
+    m = re.match(r"vehicles\[(\d+)\]\.states\[(-?\d+)\]", getattr(e, "field", "") or "")
+    if not m:
+        return msg
+    try:
+        vid = json.loads(Path(path).read_text())["vehicles"][int(m.group(1))]["id"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        vid = m.group(1)
+    return f"car {vid}, step {m.group(2)}: {msg}"
+
+
 def cmd_solve(args: argparse.Namespace) -> int:
     from cr_opt.strategies import StrategiesError, load_strategies
 
@@ -223,7 +238,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     except FileNotFoundError as e:
         raise UsageError(f"{e} (fix: give the path of a cr-strategies/1 file)") from None
     except StrategiesError as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(_name_car_and_step(e, args.strategies)) from None
     config = build_config(args)
     if args.on_arrival:
         from dataclasses import replace
@@ -349,6 +364,11 @@ def print_summary(result, stage: str | None, wall: float, files: list[Path], war
     print("stages")
     for line in stage_table([s.to_dict() for s in result.stages]):
         print(line)
+    failed = [s for s in result.stages if not s.success]
+    if failed:
+        print("not converged: " + "; ".join(
+            f"{s.name}{'' if s.vehicle is None else f' car {s.vehicle}'} ({s.status})" for s in failed[:6])
+            + (f"; ... {len(failed) - 6} more" if len(failed) > 6 else ""))
     if result.verification is not None:
         for line in summary_lines(result.verification):
             print(line)

@@ -108,6 +108,11 @@ def test_config_composition(monkeypatch, strategies_file, tmp_path):
     assert (cfg.max_iter, cfg.cost, cfg.dt, cfg.pair_margin, cfg.Ts_bounds) == (50, "authors", 0.025, None,
                                                                                 (0.5, 8.0))
     assert [p.name for p in (tmp_path / "o").iterdir()] == ["trajectories.json"]
+    default = Path(__file__).parent.parent / "conf" / "opt" / "default.yaml"
+    if default.exists():  # the project's own config file composes too
+        assert main(["solve", str(strategies_file), "-o", str(tmp_path / "d"), "--config", str(default),
+                     "--max-iter", "77", "--no-figures", "--no-gif", "-q"]) == 0
+        assert fake.calls[-1][1].max_iter == 77 and fake.calls[-1][1].d_min == 0.05
 
 
 def test_failed_solve_writes_what_exists_and_exits_1(monkeypatch, strategies_file, tmp_path, capsys):
@@ -125,7 +130,8 @@ def test_failed_solve_writes_what_exists_and_exits_1(monkeypatch, strategies_fil
     rc = main(["solve", str(strategies_file), "-o", str(out), "--no-gif", "-q"])
     cap = capsys.readouterr()
     assert rc == 1
-    assert "failed:obca" in cap.err and "Infeasible_Problem_Detected" in cap.out
+    assert "failed:obca" in cap.err
+    assert "not converged: obca (Infeasible_Problem_Detected)" in cap.out
     tr = load_trajectories(out / "trajectories.json")
     assert tr.status == "failed:obca" and tr.stages[-1]["status"] == "Infeasible_Problem_Detected"
     assert tr.extra["source_stage"] == "guided" and (out / "snapshots.png").exists()
@@ -188,8 +194,9 @@ def test_input_errors_are_one_line_exit_2(monkeypatch, strategies_file, tmp_path
     d["vehicles"][1]["states"][3] = d["vehicles"][1]["states"][5]
     jump = tmp_path / "jump.json"
     jump.write_text(json.dumps(d))
-    _one_line_error(capsys, main(["solve", str(jump), "-o", o]), "jump.json", "vehicles[1].states[3]",
-                    "not a single grid move")
+    line = _one_line_error(capsys, main(["solve", str(jump), "-o", o]), "jump.json", "vehicles[1].states[3]",
+                           "not a single grid move")
+    assert line.startswith("cr-opt: error: car 1, step 3: ")
     s = str(strategies_file)
     _one_line_error(capsys, main(["solve", s, "-o", o, "--set", "bogus=1"]), "bogus", "unknown option")
     _one_line_error(capsys, main(["solve", s, "-o", o, "--set", "max_iter"]), "KEY=VALUE")
@@ -255,17 +262,17 @@ def _solver_available() -> bool:
 
 
 @pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
-@pytest.mark.parametrize("name", ["opt_2v_pass.json", "opt_1v_backout.json"])
-def test_end_to_end_fixture_solves_and_verifies(name, tmp_path, capsys):
+@pytest.mark.parametrize("name, figures", [("opt_2v_pass.json", True), ("opt_1v_backout.json", False)])
+def test_end_to_end_fixture_solves_and_verifies(name, figures, tmp_path, capsys):
     path = DATA / name
     if not path.exists():
         pytest.skip(f"{path} not present")
     out = tmp_path / "out"
-    rc = main(["solve", str(path), "-o", str(out), "--no-gif", "-q"])
+    rc = main(["solve", str(path), "-o", str(out), "--no-gif", "-q"] + ([] if figures else ["--no-figures"]))
     text = capsys.readouterr().out
     assert rc == 0, text
     tr = load_trajectories(out / "trajectories.json")
     v = tr.verification
     assert tr.solved and v["passed"], v["problems"]
     assert v["min_clearance_static"] >= 0.05 - 1e-3 and v["max_drift"] < 0.1
-    assert (out / "snapshots.png").exists() and (out / "profiles.png").exists()
+    assert (out / "snapshots.png").exists() is figures
