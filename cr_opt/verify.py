@@ -17,6 +17,7 @@ grids starting at t = 0) and ``d_min``. The checks:
   ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
   ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
   given rear-axle positions is the drift; it must stay under ``drift_tol`` (0.1 m).
+* **starts** - every car's first sample is the nominal pose of its start cells, at rest (1e-3).
 * **goals** - every car ends with its rear axle in the back cell of its goal, its front axle in the front
   cell, its heading within ``heading_tol`` of the goal heading, and |v|, |delta| under their tolerances.
 
@@ -322,6 +323,20 @@ def check_goals(scenario: Scenario, trajs: Mapping[int, CarTrajectory], *, headi
     return out
 
 
+def check_starts(scenario: Scenario, trajs: Mapping[int, CarTrajectory], tol: float = 1e-3):
+    """Whether each car's first sample is its start: the nominal pose of its start cells, at rest."""
+    out: dict[int, dict[str, Any]] = {}
+    cars = {v.id: v for v in scenario.vehicles}
+    for vid, tr in trajs.items():
+        x, y, psi = scenario.nominal_pose(cars[vid].start)
+        pos_err = math.hypot(float(tr.x[0]) - x, float(tr.y[0]) - y)
+        psi_err = abs(_wrap(float(tr.psi[0]) - psi))
+        rest = max(abs(float(tr.v[0])), abs(float(tr.delta[0])))
+        out[vid] = {"position_error": _r(pos_err), "heading_error": _r(psi_err), "v0_delta0": _r(rest),
+                    "ok": bool(pos_err <= tol and psi_err <= tol and rest <= tol)}
+    return out
+
+
 # ------------------------------------------------------------------------------------------------------
 # the report
 # ------------------------------------------------------------------------------------------------------
@@ -359,6 +374,13 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
     dyn = check_dynamics(scenario, trajs, opt["hold"], opt["hold_period"])
     goals = check_goals(scenario, trajs, heading_tol=opt["heading_tol"], v_tol=opt["goal_v_tol"],
                         delta_tol=opt["goal_delta_tol"], tol=opt["bound_tol"])
+    starts = check_starts(scenario, trajs)
+    starts_ok = all(st["ok"] for st in starts.values())
+    for vid, st in starts.items():
+        if not st["ok"]:
+            problems.append(f"car {vid} does not start at its start pose at rest (position error "
+                            f"{st['position_error']} m, heading error {st['heading_error']} rad, "
+                            f"max |v|, |delta| {st['v0_delta0']})")
     missing = sorted({v.id for v in scenario.vehicles} - set(trajs))
     if missing:
         problems.append(f"no trajectory for car(s) {missing}")
@@ -391,7 +413,7 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
                    if not g[k]]
             problems.append(f"car {vid} does not end in its goal: {', '.join(why)} failed")
 
-    passed = bool(sampling_ok and static_ok and vehicles_ok and bounds_ok and drift_ok and goals_ok)
+    passed = bool(sampling_ok and static_ok and vehicles_ok and bounds_ok and drift_ok and goals_ok and starts_ok)
     p = scenario.vehicle
     motion = 0.0
     for tr in trajs.values():
@@ -404,7 +426,8 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
                              "bounds_ok": all(r["ok"] for r in b_per_car[vid].values()),
                              "goal_ok": goals[vid]["ok"], "end_time": _r(trajs[vid].t[-1], 4),
                              "on_arrival": next(v.on_arrival for v in scenario.vehicles if v.id == vid),
-                             "dynamics": dyn[vid], "bounds": b_per_car[vid], "goal": goals[vid]}
+                             "dynamics": dyn[vid], "bounds": b_per_car[vid], "goal": goals[vid],
+                             "start": starts[vid]}
     worst_static = {k: (_r(v) if isinstance(v, float) else v) for k, v in s_worst.items()}
     worst_vehicles = ({k: (_r(v) if isinstance(v, float) else v) for k, v in v_worst.items()}
                       if v_pairs else None)
@@ -416,6 +439,7 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
         "bounds_ok": bounds_ok,
         "goals_ok": goals_ok,
         "sampling_ok": sampling_ok,
+        "starts_ok": starts_ok,
         "drift_ok": drift_ok,
         "clearance_ok": bool(static_ok and vehicles_ok),
         "d_min": d_min,

@@ -230,3 +230,13 @@ def test_clearance_series_matches_the_report():
     t, d = pairs[(0, 1)]
     assert t[-1] == pytest.approx(east_drive().t[-1])  # the stay car is compared until the end
     assert d.min() == pytest.approx(rep["min_clearance_vehicles"], abs=1e-6)
+
+
+def test_wrong_start_detected():
+    sc = lane_scenario([EAST, WEST])
+    tr = east_drive()
+    moved = dataclasses.replace(tr, x=tr.x + 0.5)  # consistent dynamics, but not from the start cells
+    rep = verify(sc, [moved, west_drive()], d_min=0.05, Ts=2.0)
+    assert not rep["starts_ok"] and not rep["passed"]
+    assert rep["details"]["per_car"]["0"]["start"]["position_error"] == pytest.approx(0.5)
+    assert any("start pose" in p for p in rep["problems"])
