@@ -52,8 +52,12 @@ def radau(degree: int) -> Radau:
         dp = np.polyder(p)
         for c in range(1, d + 1):
             C[r, c - 1] = dp(tau[c])
-        if r > 0:
-            B[r - 1] = np.polyint(p)(1.0)
+    for c in range(1, d + 1):  # quadrature weights: the Lagrange basis on the d roots alone, integrated
+        p = np.poly1d([1.0])
+        for q in range(1, d + 1):
+            if q != c:
+                p *= np.poly1d([1.0, -tau[q]]) / (tau[c] - tau[q])
+        B[c - 1] = np.polyint(p)(1.0)
     return Radau(d, tau, C, B)
 
 
@@ -70,31 +74,42 @@ def point_times(n_elements: int, degree: int, h: float) -> np.ndarray:
     return np.array(t)
 
 
-def dynamics_residuals(Z, U, h, f: ca.Function, degree: int) -> list:
-    """Collocation equations (each must be 0): sum_r C[r, c] Z_r - h f(Z_c, U_j) on every element and root.
-
-    Z: (nx, N d + 1) symbols, U: (nu, N), h: a number or a symbol (the joint stage's Ts / E)."""
+@lru_cache(maxsize=64)
+def _derivative_matrix(n_elements: int, degree: int) -> ca.DM:
+    """Sparse D with (Z @ D)[:, j d + c - 1] = dZ/dtau at root c of element j."""
     rd = radau(degree)
     d = degree
+    D = np.zeros((n_elements * d + 1, n_elements * d))
+    for j in range(n_elements):
+        D[j * d:(j + 1) * d + 1, j * d:(j + 1) * d] = rd.C
+    return ca.sparsify(ca.DM(D))
+
+
+def _held(U, degree: int):
+    """Inputs repeated at every root: column j d + c - 1 holds U[:, j]."""
     N = U.shape[1]
-    res = []
-    for j in range(N):
-        cols = [Z[:, j * d + r] for r in range(d + 1)]
-        for c in range(1, d + 1):
-            dz = sum(rd.C[r, c - 1] * cols[r] for r in range(d + 1))
-            res.append(dz - h * f(cols[c], U[:, j]))
-    return res
+    return U[:, [j for j in range(N) for _ in range(degree)]]
+
+
+def dynamics_residuals(Z, U, h, f: ca.Function, degree: int):
+    """Collocation equations, one matrix (nx, N d) that must be 0: sum_r C[r, c] Z_r - h f(Z_c, U_j) on
+    every element j and root c.
+
+    Z: (nx, N d + 1) symbols, U: (nu, N), h: a number or a symbol (the joint stage's Ts / E)."""
+    N = U.shape[1]
+    if N == 0:
+        return ca.SX(Z.shape[0], 0)
+    F = f.map(N * degree)
+    return ca.mtimes(Z, _derivative_matrix(N, degree)) - h * F(Z[:, 1:], _held(U, degree))
 
 
 def quadrature(Z, U, h, L: ca.Function, degree: int):
     """Integral of the running cost L(z, u) with the Radau weights."""
-    rd = radau(degree)
-    d = degree
-    total = 0
-    for j in range(U.shape[1]):
-        for c in range(1, d + 1):
-            total += rd.B[c - 1] * L(Z[:, j * d + c], U[:, j])
-    return h * total
+    N = U.shape[1]
+    if N == 0:
+        return 0
+    w = np.tile(radau(degree).B, N)
+    return h * ca.dot(ca.DM(w), ca.vec(L.map(N * degree)(Z[:, 1:], _held(U, degree))))
 
 
 def evaluate(Z: np.ndarray, U: np.ndarray, h: float, degree: int,
@@ -113,3 +128,36 @@ def evaluate(Z: np.ndarray, U: np.ndarray, h: float, degree: int,
     idx = j[:, None] * d + np.arange(d + 1)[None, :]  # (n, d+1) columns of each element
     states = np.einsum("nr,xnr->xn", basis, Z[:, idx])
     return states, U[:, j]
+
+
+def column_u(n_elements: int, degree: int) -> np.ndarray:
+    """The columns of Z in element units u = t / h: 0, then j + tau_c."""
+    rd = radau(degree)
+    return np.concatenate([[0.0], (np.arange(n_elements)[:, None] + rd.tau[1:][None, :]).ravel()])
+
+
+def interpolation_matrix(n_elements: int, degree: int, us) -> ca.DM:
+    """Sparse W with (Z @ W)[:, q] = the state polynomial at u = us[q] (element units, clipped to the
+    horizon). A u on a column picks that column exactly; any other u interpolates inside its element, so an
+    OBCA block can sit between collocation points at no extra variables."""
+    rd = radau(degree)
+    d = degree
+    W = np.zeros((n_elements * d + 1, len(us)))
+    for q, u in enumerate(us):
+        u = min(max(float(u), 0.0), float(n_elements))
+        j = min(int(np.floor(u + 1e-12)), n_elements - 1)
+        s = u - j
+        hit = np.nonzero(np.abs(rd.tau - s) < 1e-9)[0]
+        if len(hit):
+            W[j * d + hit[0], q] = 1.0
+        else:
+            W[j * d:(j + 1) * d + 1, q] = rd.lagrange(np.array([s]))[0]
+    return ca.sparsify(ca.DM(W))
+
+
+def states_at(Z, us, degree: int):
+    """Z's state polynomials at element coordinates us (SX or DM in, same out), held after the horizon."""
+    N = (Z.shape[1] - 1) // degree
+    if N == 0:
+        return ca.repmat(Z[:, 0], 1, len(us))
+    return ca.mtimes(Z, interpolation_matrix(N, degree, list(us)))

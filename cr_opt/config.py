@@ -7,7 +7,7 @@ hand the mapping to :meth:`OptConfig.from_dict`.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 COSTS = ("paper", "authors")
@@ -68,10 +68,11 @@ class OptConfig:
     pair_margin: float | None = 1.5
     active_set: bool = True
     active_set_rounds: int = 5
-    obstacle_margin: float | None = None
+    obstacle_margin: float | None = 1.0
     dense_check_points: int = 10  # samples per finite element of the exact post-solve check
     dt: float = 0.05
     print_level: int = 0
+    ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}
 
     def __post_init__(self) -> None:
         self.validate()
@@ -126,6 +127,8 @@ class OptConfig:
         choice("final", FINALS)
         choice("linear_solver", LINEAR_SOLVERS)
         choice("mu_strategy", MU_STRATEGIES)
+        if not isinstance(self.ipopt, dict) or not all(isinstance(k, str) for k in self.ipopt):
+            raise OptConfigError("ipopt", f"expected a mapping of IPOPT option names to values, got {self.ipopt!r}")
         flag("final_heading_fixed")
         flag("active_set")
 
@@ -170,4 +173,9 @@ class OptConfig:
             "ipopt.print_level": self.print_level,
             "ipopt.sb": "yes",
             "print_time": False,
+            # MUMPS's own matrix scaling stalled the guided stage on strategies with stop steps (1000 it
+            # against 10 without it; scripts/bench_opt_solvers.py)
+            "ipopt.mumps_scaling": 0,
+            "ipopt.mumps_permuting_scaling": 0,
+            **{f"ipopt.{k}": v for k, v in self.ipopt.items()},
         }

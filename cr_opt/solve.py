@@ -17,17 +17,18 @@ from cr_opt.collocation import evaluate
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
 from cr_opt.result import CarTrajectory, OptResult, StageRecord
-from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_violations, merge_points, pair_selection
+from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_check, pair_selection
 from cr_opt.stages.nlp import Solution
 from cr_opt.stages.obca import (
     PairDuals,
     StaticDuals,
     build_static_dual_ws,
+    merge_points,
     pair_duals_from,
     static_duals_from,
     static_selection,
 )
-from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
+from cr_opt.stages.single import bezier_states, build_guided, build_obca
 from cr_opt.strategies import Strategies
 
 Progress = Callable[[str], None]
@@ -86,10 +87,13 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     def record(name: str, sol: Solution, vehicle: int | None, **extra) -> None:
         rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations, seconds=sol.seconds,
                           objective=None if not np.isfinite(sol.objective) else sol.objective,
-                          vehicle=vehicle, success=sol.success, extra=extra)
+                          vehicle=vehicle, success=sol.success,
+                          extra={"build_seconds": sol.build_seconds, "variables": sol.size[0],
+                                 "constraints": sol.size[1], **extra})
         records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
-        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {sol.seconds:.2f} s")
+        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {sol.seconds:.2f} s "
+            f"(build {sol.build_seconds:.2f} s, {sol.size[0]} vars)")
         if not sol.success and name not in failed:
             failed.append(name)
 
@@ -103,41 +107,45 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         say(f"stage bezier car {i}: ok")
     best = ("bezier", {i: progressive["bezier"][i] for i in ids}, config.Ts_bar)
 
-    def single_stage(name: str, build) -> tuple[dict, dict, bool]:
-        Z, U, ok = {}, {}, True
+    def single_stage(name: str, build) -> tuple[dict, dict, dict, bool]:
+        Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
         for i in ids:
             sol = build(i).solve()
             record(name, sol, i)
-            Z[i], U[i] = sol.values["Z"], sol.values["U"]
+            Z[i], U[i], sols[i] = sol.values["Z"], sol.values["U"], sol
             ok &= sol.success
             progressive[name][i] = resample(i, Z[i], U[i], h_bar, config)
-        return Z, U, ok
+        return Z, U, sols, ok
 
     # 2. strategy-guided, per car, fixed Ts
-    Zg, Ug, ok = single_stage("guided", lambda i: build_guided(scenario, guides[i], config, Zb[i]))
+    Zg, Ug, _, ok = single_stage("guided", lambda i: build_guided(scenario, guides[i], config, Zb[i]))
     if ok:
         best = ("guided", progressive["guided"], config.Ts_bar)
 
     # 3. H-OBCA duals against the static obstacles
-    static_pts: dict[int, dict[int, list[int]]] = {}
+    static_pts: dict[int, dict[int, list[float]]] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
-        static_pts[i] = static_selection(scenario, Zg[i], config.obstacle_margin)
-        static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i, "")
+        static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin)
+        static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i)
 
-    # 4. OBCA, per car
-    Zo, Uo, ok = single_stage("obca", lambda i: build_obca(scenario, guides[i], config, Zg[i], Ug[i],
-                                                           static_pts[i], static_duals[i]))
+    # 4. OBCA, per car; its optimal duals warm-start the joint stage
+    Zo, Uo, sols, ok = single_stage("obca", lambda i: build_obca(scenario, guides[i], config, Zg[i], Ug[i],
+                                                                 static_pts[i], static_duals[i]))
     if ok:
         best = ("obca", progressive["obca"], config.Ts_bar)
-    for i in ids:  # the OBCA iterate can have moved: refresh the selection and duals if they are pruned
-        if config.obstacle_margin is not None:
-            static_pts[i] = static_selection(scenario, Zo[i], config.obstacle_margin)
-        static_duals[i] = _static_ws(scenario, Zo[i], static_pts[i], config, record, i, "")
+    for i in ids:
+        static_duals[i] = static_duals_from(sols[i], "", static_pts[i])
+        if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
+            more = static_selection(scenario, Zo[i], config.degree, config.obstacle_margin)
+            merged = merge_points(static_pts[i], more)
+            if merged != static_pts[i]:
+                static_pts[i] = merged
+                static_duals[i] = _static_ws(scenario, Zo[i], merged, config, record, i)
 
     # 5. car-car duals
-    pair_pts = pair_selection(scenario, guides, Zo, config.pair_margin)
+    pair_pts = pair_selection(scenario, guides, Zo, config)
     pair_duals = _pair_ws(scenario, Zo, pair_pts, config, record)
 
     # 6. joint, with the exact check and re-solve
@@ -152,50 +160,57 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat)
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
-        Ts_r = float(sol.values["Ts"][0, 0])
         if not sol.success:
             break
-        Ts = Ts_r
+        Ts = float(sol.values["Ts"][0, 0])
         h = Ts / config.elements_per_step
         progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
-        new_pairs, new_static, min_pair, min_static = dense_violations(
-            scenario, guides, Z, U, Ts, config, pair_pts, static_pts)
-        records[-1].extra.update(min_clearance_vehicles=min_pair if np.isfinite(min_pair) else None,
-                                 min_clearance_static=min_static)
-        if not config.active_set or (not new_pairs and not new_static):
+        chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts)
+        records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
+                                 min_clearance_static=_finite(chk.min_static))
+        if not config.active_set or chk.clean:
             joint_ok = True  # clean, or the check is off
             break
-        say(f"stage joint: exact check adds {sum(map(len, new_pairs.values()))} car-car and "
-            f"{sum(len(c) for p in new_static.values() for c in p.values())} static points")
-        pair_pts = merge_points(pair_pts, new_pairs)
-        sd = {}
+        if rnd == config.active_set_rounds:
+            break  # violations left and no rounds left
+        say(f"stage joint: exact check adds {sum(map(len, chk.new_pairs.values()))} car-car and "
+            f"{sum(len(c) for p in chk.new_static.values() for c in p.values())} static points")
+        sd: dict[int, StaticDuals | None] = {}
         for i in ids:
-            if i in new_static:
-                static_pts[i] = merge_points(static_pts[i], new_static[i])
-                sd[i] = _static_ws(scenario, Z[i], static_pts[i], config, record, i, "")
+            old = static_duals_from(sol, f"c{i}", static_pts[i])
+            if i in chk.new_static:
+                static_pts[i] = merge_points(static_pts[i], chk.new_static[i])
+                sd[i] = _static_ws(scenario, Z[i], static_pts[i], config, record, i)
             else:
-                sd[i] = static_duals_from(sol, f"c{i}", static_pts[i])
-        init = JointInit(Z, U, sd, _pair_ws(scenario, Z, pair_pts, config, record), Ts)
-    else:
-        failed.append("joint")  # rounds exhausted with violations left
-    if not joint_ok and "joint" not in failed:
-        failed.append("joint")
+                sd[i] = old
+        old_pairs = pair_duals_from(sol, pair_pts)
+        if chk.new_pairs:
+            pair_pts = merge_points(pair_pts, chk.new_pairs)
+            pd = _pair_ws(scenario, Z, pair_pts, config, record)
+        else:
+            pd = old_pairs
+        init = JointInit(Z, U, sd, pd, Ts)
     if joint_ok:
         best = ("joint", progressive["joint"], Ts)
         status = "solved"
     else:
+        failed.append("joint")
         status = f"failed:{failed[0]}"
     say(f"result: {status} (trajectories from stage {best[0]}, Ts = {best[2]:.3f} s)")
     return OptResult(scenario=scenario, strategies=strategies, status=status, Ts=best[2], dt=config.dt,
                      stages=records, trajectories=dict(best[1]), progressive=progressive)
 
 
-def _static_ws(scenario, Z, points, config, record, i, prefix) -> StaticDuals | None:
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _static_ws(scenario, Z, points, config, record, i) -> StaticDuals | None:
     if not any(points.values()):
         return None
     sol = build_static_dual_ws(scenario, Z, points, config).solve()
     record("hobca_dual", sol, i)
-    return static_duals_from(sol, prefix, points)
+    return static_duals_from(sol, "", points)
 
 
 def _pair_ws(scenario, Z, points, config, record) -> PairDuals | None:
@@ -206,4 +221,4 @@ def _pair_ws(scenario, Z, points, config, record) -> PairDuals | None:
     return pair_duals_from(sol, points)
 
 
-__all__ = ["solve", "resample", "guess_inputs"]
+__all__ = ["solve", "resample"]

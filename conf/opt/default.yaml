@@ -17,7 +17,8 @@ max_iter: 1000
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
-obstacle_margin: null     # m, static blocks only where closer; null = every obstacle at every point
+obstacle_margin: 1.0      # m, static blocks only where the warm start is closer; null = all
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 print_level: 0            # IPOPT print level
+ipopt: {}                 # extra IPOPT options, e.g. {mumps_pivtol: 1.0e-4}

@@ -82,14 +82,13 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
     Z = nlp.var(zn, NX, npts, lb, ub)
     U = nlp.var(un, 2, N, ulb, uub)
     fdyn = bicycle(vp.wheelbase)
-    for r in dynamics_residuals(Z, U, h, fdyn, d):
-        nlp.subject_to(r)
+    nlp.subject_to(dynamics_residuals(Z, U, h, fdyn, d))
     wb = vp.wheelbase
-    for k in range(1, guide.K + 1):  # front axle in the front square
-        c = k * E * d
-        sq = guide.front[k]
-        nlp.subject_to(Z[0, c] + wb * ca.cos(Z[2, c]), sq[0], sq[1])
-        nlp.subject_to(Z[1, c] + wb * ca.sin(Z[2, c]), sq[2], sq[3])
+    if guide.K:  # front axle in the front square at t = k Ts
+        cols = [k * E * d for k in range(1, guide.K + 1)]
+        sq = np.array(guide.front[1:])
+        nlp.subject_to(Z[0, cols] + wb * ca.cos(Z[2, cols]), sq[:, 0], sq[:, 1])
+        nlp.subject_to(Z[1, cols] + wb * ca.sin(Z[2, cols]), sq[:, 2], sq[:, 3])
     if N:
         nlp.f = nlp.f + quadrature(Z, U, h, running_cost(config), d)
         if config.cost == "authors":

@@ -1,88 +1,96 @@
 """Stage 5 and 6: car-car dual warm start and the joint multi-car OCP with one shared, free Ts.
 
-Joint point c is the same instant for every car (same element length Ts / E, same degree), so car i's
-column c meets car j's column c. After its horizon a ``stay`` car is held at its final state, which is a
-decision variable; a ``leave`` car is gone.
+Every car uses the same element length h = Ts / E and degree, so element coordinate u = t / h is the same
+instant for every car. Car-car and static blocks sit at points u: collocation columns, or (added by the
+exact check) between them, where the state is the collocation polynomial, linear in the columns. After its
+horizon a ``stay`` car is held at its final state, which is a decision variable; a ``leave`` car is gone.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
-from cr_opt.collocation import evaluate, radau
+from cr_opt.collocation import column_u, evaluate, states_at
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.polytopes import body_vertices, polygon_distance
 from cr_opt.scenario import Scenario
 from cr_opt.stages.car import add_car
 from cr_opt.stages.nlp import NLP, Problem
-from cr_opt.stages.obca import PairDuals, PairKey, StaticDuals, add_pair_obca, add_static_obca
+from cr_opt.stages.obca import (
+    PairDuals,
+    Points,
+    StaticDuals,
+    add_pair_obca,
+    add_static_obca,
+    build_pair_dual_ws,
+    ukey,
+)
 
 VIOLATION_TOL = 1e-3  # the verification tolerance on d_min
 
 
-def pair_extent(gi: CarGuide, gj: CarGuide, last_i: int, last_j: int) -> int:
-    """The last joint point at which both cars are present and at least one still moves."""
+def n_elements(Z: np.ndarray, degree: int) -> int:
+    return (Z.shape[1] - 1) // degree
+
+
+def pair_extent(gi: CarGuide, gj: CarGuide, Ni: int, Nj: int) -> int:
+    """The last element boundary (in elements) up to which both cars are present and one still moves."""
     si, sj = gi.on_arrival == "stay", gj.on_arrival == "stay"
     if si and sj:
-        return max(last_i, last_j)
+        return max(Ni, Nj)
     if si:
-        return last_j
+        return Nj
     if sj:
-        return last_i
-    return min(last_i, last_j)
+        return Ni
+    return min(Ni, Nj)
 
 
-def pose_lookup(Zs: dict[int, object]):
-    """pose_at(i, c): car i's state at joint point c, held at its last column after its horizon."""
-    def pose_at(i: int, c: int):
-        Z = Zs[i]
-        return Z[:, min(c, Z.shape[1] - 1)]
-    return pose_at
-
-
-def pair_candidates(guides: dict[int, CarGuide], Zs: dict[int, np.ndarray]) -> dict[PairKey, list[int]]:
+def pair_candidates(guides: dict[int, CarGuide], Zs: dict[int, np.ndarray], degree: int) -> Points:
+    """Every joint column at which a pair may meet (u = 0, the grid-legal start, excluded)."""
     ids = sorted(guides)
     out = {}
     for a, i in enumerate(ids):
         for j in ids[a + 1:]:
-            n = pair_extent(guides[i], guides[j], Zs[i].shape[1] - 1, Zs[j].shape[1] - 1)
-            out[(i, j)] = list(range(1, n + 1))  # point 0 is the fixed, grid-legal start
+            Ni, Nj = n_elements(Zs[i], degree), n_elements(Zs[j], degree)
+            ext = pair_extent(guides[i], guides[j], Ni, Nj)
+            out[(i, j)] = [ukey(u) for u in column_u(ext, degree)[1:]]
     return out
 
 
-def pair_point_distances(scenario: Scenario, Zs: dict[int, np.ndarray], points: dict[PairKey, list[int]]):
-    """Exact body distance of each pair at its joint points."""
+def pair_point_distances(scenario: Scenario, Zs: dict[int, np.ndarray], points: Points, degree: int):
+    """Exact body distance of each pair at its points."""
     out = {}
-    for (i, j), cols in points.items():
-        if not cols:
+    for (i, j), us in points.items():
+        if not us:
             out[(i, j)] = np.zeros(0)
             continue
-        ci = np.minimum(cols, Zs[i].shape[1] - 1)
-        cj = np.minimum(cols, Zs[j].shape[1] - 1)
-        Pi = body_vertices(scenario.vehicle, *Zs[i][:3, ci])
-        Pj = body_vertices(scenario.vehicle, *Zs[j][:3, cj])
-        out[(i, j)] = polygon_distance(Pi, Pj)
+        zi = np.asarray(states_at(ca.DM(Zs[i]), us, degree))
+        zj = np.asarray(states_at(ca.DM(Zs[j]), us, degree))
+        out[(i, j)] = polygon_distance(body_vertices(scenario.vehicle, *zi[:3]),
+                                       body_vertices(scenario.vehicle, *zj[:3]))
     return out
 
 
 def pair_selection(scenario: Scenario, guides: dict[int, CarGuide], Zs: dict[int, np.ndarray],
-                   margin: float | None) -> dict[PairKey, list[int]]:
-    """Pairs/points with a car-car block: every candidate, or those the warm start puts within margin."""
-    cand = pair_candidates(guides, Zs)
-    if margin is None:
+                   config: OptConfig) -> Points:
+    """Pairs/points with a car-car block: every candidate (pair_margin None), or those the warm start puts
+    within pair_margin."""
+    cand = pair_candidates(guides, Zs, config.degree)
+    if config.pair_margin is None:
         return cand
-    dist = pair_point_distances(scenario, Zs, cand)
-    return {k: [c for c, dd in zip(cols, dist[k], strict=True) if dd < margin] for k, cols in cand.items()}
+    dist = pair_point_distances(scenario, Zs, cand, config.degree)
+    return {k: [u for u, dd in zip(us, dist[k], strict=True) if dd < config.pair_margin]
+            for k, us in cand.items()}
 
 
-def build_pair_dual(scenario: Scenario, Zs: dict[int, np.ndarray], points: dict[PairKey, list[int]],
+def build_pair_dual(scenario: Scenario, Zs: dict[int, np.ndarray], points: Points,
                     config: OptConfig) -> Problem:
-    """Stage 5 for the trajectories Zs (numeric)."""
-    from cr_opt.stages.obca import build_pair_dual_ws
-    return build_pair_dual_ws(scenario, pose_lookup(Zs), points, config)
+    """Stage 5 for the (numeric) trajectories Zs."""
+    return build_pair_dual_ws(scenario, Zs, points, config)
 
 
 @dataclass
@@ -95,8 +103,7 @@ class JointInit:
 
 
 def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConfig,
-                static_points: dict[int, dict[int, list[int]]], pair_points: dict[PairKey, list[int]],
-                init: JointInit) -> Problem:
+                static_points: dict[int, Points], pair_points: Points, init: JointInit) -> Problem:
     """Stage 6: every car, a shared Ts (one RL step) in Ts_bounds, static OBCA per car, car-car OBCA at
     ``pair_points``; each car starts from its own warm start."""
     nlp = NLP("joint")
@@ -105,9 +112,11 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     Zsym = {}
     for i, g in guides.items():
         car = add_car(nlp, scenario, g, config, h, f"c{i}")
-        add_static_obca(nlp, f"c{i}", car.Z, scenario, static_points[i], config.d_min, init.static.get(i))
         Zsym[i] = car.Z
-    add_pair_obca(nlp, pose_lookup(Zsym), pair_points, scenario, config.d_min, init.pairs)
+        add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,
+                        static_points[i], config.d_min, init.static.get(i))
+    add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
+                  config.d_min, init.pairs)
     prob = nlp.build(config)
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])
@@ -115,75 +124,76 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     return prob
 
 
-def _bracket(t: np.ndarray, h: float, degree: int) -> list[int]:
-    """The collocation columns just before and after each time t."""
-    rd = radau(degree)
-    j = np.floor(t / h + 1e-12).astype(int)
-    s = t / h - j
-    r = np.clip(np.searchsorted(rd.tau, s, side="right") - 1, 0, degree - 1)
-    base = j * degree + r
-    return sorted({int(c) for c in np.concatenate([base, base + 1])})
+def _worst_in_runs(t: np.ndarray, dist: np.ndarray, thr: float) -> list[float]:
+    """The time of the smallest distance in every run of samples below thr."""
+    bad = dist < thr
+    out = []
+    k = 0
+    while k < len(t):
+        if bad[k]:
+            e = k
+            while e + 1 < len(t) and bad[e + 1]:
+                e += 1
+            out.append(float(t[k + int(np.argmin(dist[k:e + 1]))]))
+            k = e + 1
+        else:
+            k += 1
+    return out
 
 
-def dense_violations(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
-                     U: dict[int, np.ndarray], Ts: float, config: OptConfig,
-                     pair_points: dict[PairKey, list[int]], static_points: dict[int, dict[int, list[int]]]):
-    """Exact dense check of a joint solution: (new pair points, new static points, min pair clearance,
-    min static clearance). A point is new if a sample near it is closer than d_min - 1e-3 and it has no
-    block yet."""
+@dataclass
+class Check:
+    """The exact dense check of a joint solution."""
+
+    new_pairs: Points
+    new_static: dict[int, Points]
+    min_pair: float
+    min_static: float
+
+    @property
+    def clean(self) -> bool:
+        return not self.new_pairs and not self.new_static
+
+
+def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
+                U: dict[int, np.ndarray], Ts: float, config: OptConfig, pair_points: Points,
+                static_points: dict[int, Points]) -> Check:
+    """Sample every car's collocation polynomials ``dense_check_points`` times per element; wherever a
+    car-car or car-obstacle distance falls below d_min - 1e-3, the worst sample of that stretch becomes a
+    new block point, unless it has one already."""
     E, d = config.elements_per_step, config.degree
     h = Ts / E
     n = config.dense_check_points
 
-    def bodies(i: int, t: np.ndarray) -> np.ndarray:  # evaluate() clips t to the horizon: the stay rule
-        z = evaluate(Z[i], U[i], h, d, t)[0]
+    def bodies(i: int, u: np.ndarray) -> np.ndarray:  # evaluate() clips t to the horizon: the stay rule
+        z = evaluate(Z[i], U[i], h, d, u * h)[0] if U[i].shape[1] else np.repeat(Z[i][:, :1], len(u), 1)
         return body_vertices(scenario.vehicle, z[0], z[1], z[2])
 
-    def grid(last_col: int) -> np.ndarray:
-        T = _column_time(last_col, h, d)
-        return np.linspace(0.0, T, max(1, int(np.ceil(T / h - 1e-9))) * n + 1)
-
     thr = config.d_min - VIOLATION_TOL
-    new_pairs: dict[PairKey, list[int]] = {}
+    new_pairs: Points = {}
     min_pair = np.inf
-    for (i, j) in pair_candidates(guides, Z):
-        ext = pair_extent(guides[i], guides[j], Z[i].shape[1] - 1, Z[j].shape[1] - 1)
+    for (i, j) in pair_candidates(guides, Z, d):
+        ext = pair_extent(guides[i], guides[j], n_elements(Z[i], d), n_elements(Z[j], d))
         if ext < 1:
             continue
-        t = grid(ext)
-        dist = polygon_distance(bodies(i, t), bodies(j, t))
+        u = np.linspace(0.0, ext, ext * n + 1)
+        dist = polygon_distance(bodies(i, u), bodies(j, u))
         min_pair = min(min_pair, float(dist.min()))
-        bad = t[dist < thr]
-        if len(bad):
-            have = set(pair_points.get((i, j), []))
-            add = [c for c in _bracket(bad, h, d) if c not in have and 1 <= c <= ext]
-            if add:
-                new_pairs[(i, j)] = add
-    new_static: dict[int, dict[int, list[int]]] = {}
+        have = {ukey(q) for q in pair_points.get((i, j), [])}
+        add = [ukey(q) for q in _worst_in_runs(u, dist, thr) if ukey(q) not in have and q > 0]
+        if add:
+            new_pairs[(i, j)] = add
+    new_static: dict[int, Points] = {}
     min_static = np.inf
     for i in guides:
-        t = grid(Z[i].shape[1] - 1)
-        P = bodies(i, t)
+        N = n_elements(Z[i], d)
+        u = np.linspace(0.0, N, max(N, 1) * n + 1)
+        P = bodies(i, u)
         for m, o in enumerate(scenario.obstacles):
             dist = polygon_distance(P, np.asarray(o, float)[None])
             min_static = min(min_static, float(dist.min()))
-            bad = t[dist < thr]
-            if len(bad):
-                have = set(static_points[i].get(m, []))
-                add = [c for c in _bracket(bad, h, d) if c not in have and c < Z[i].shape[1]]
-                if add:
-                    new_static.setdefault(i, {})[m] = add
-    return new_pairs, new_static, min_pair, min_static
-
-
-def _column_time(c: int, h: float, degree: int) -> float:
-    """Time of joint point c."""
-    j, r = divmod(c, degree)
-    return float(h * (j + radau(degree).tau[r])) if r else float(h * j)
-
-
-def merge_points(a: dict, b: dict) -> dict:
-    out = {k: list(v) for k, v in a.items()}
-    for k, v in b.items():
-        out[k] = sorted(set(out.get(k, [])) | set(v))
-    return out
+            have = {ukey(q) for q in static_points[i].get(m, [])}
+            add = [ukey(q) for q in _worst_in_runs(u, dist, thr) if ukey(q) not in have]
+            if add:
+                new_static.setdefault(i, {})[m] = add
+    return Check(new_pairs, new_static, min_pair, min_static)

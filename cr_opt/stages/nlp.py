@@ -16,7 +16,11 @@ INF = np.inf
 
 
 def _full(value, shape: tuple[int, int]) -> np.ndarray:
-    return np.broadcast_to(np.asarray(value, float), shape).reshape(-1, order="F")
+    """A scalar, an array of the shape, or a flat array in column-major order -> flat column-major."""
+    v = np.asarray(value, float)
+    if v.ndim == 1 and v.size == shape[0] * shape[1] and v.shape != shape:
+        return v.copy()
+    return np.broadcast_to(v, shape).reshape(-1, order="F")
 
 
 class NLP:
@@ -57,6 +61,7 @@ class NLP:
         self.f = f
 
     def build(self, config: OptConfig) -> Problem:
+        t0 = time.perf_counter()
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*self._g) if self._g else ca.SX(0, 1)
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, config.ipopt_options())
@@ -64,8 +69,10 @@ class NLP:
         def cat(parts: list[np.ndarray]) -> np.ndarray:
             return np.concatenate(parts) if parts else np.zeros(0)
 
-        return Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
+        prob = Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
                        cat(self._lbg), cat(self._ubg))
+        prob.build_seconds = time.perf_counter() - t0
+        return prob
 
 
 @dataclass
@@ -79,6 +86,8 @@ class Solution:
     values: dict[str, np.ndarray]
     x: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     max_violation: float = 0.0
+    build_seconds: float = 0.0
+    size: tuple[int, int] = (0, 0)
 
 
 @dataclass
@@ -91,6 +100,12 @@ class Problem:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
+    build_seconds: float = 0.0  # nlpsol creation (the symbolic derivatives), not counting the modelling
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(variables, constraints)."""
+        return len(self.x0), len(self.lbg)
 
     def set_initial(self, name: str, value) -> None:
         start, shape = self.blocks[name]
@@ -118,4 +133,5 @@ class Problem:
             status, success, iters, x = f"error: {e}"[:200], False, 0, self.x0.copy()
             f, viol = float("nan"), float("inf")
         secs = time.perf_counter() - t0
-        return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol)
+        return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol,
+                        self.build_seconds, self.size)

@@ -15,14 +15,16 @@ duals: small convex problems) and the OCPs (trajectory free, distance bound >= d
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from cr_opt.collocation import column_u, states_at
 from cr_opt.config import OptConfig
 from cr_opt.polytopes import body_hrep, body_vertices, hrep_from_vertices, polygon_distance
 from cr_opt.scenario import Scenario
-from cr_opt.stages.nlp import INF, NLP, Solution
+from cr_opt.stages.nlp import INF, NLP, Problem, Solution
 
 
 def _rot(psi):
@@ -51,64 +53,115 @@ def pair_terms(zi, zj, lij, lji, s, G, g):
     return dist, eq, ca.sumsqr(s)
 
 
+@lru_cache(maxsize=64)
+def _static_fn(A_key: bytes, b_key: bytes, n: int, G_key: bytes, g_key: bytes) -> ca.Function:
+    A = np.frombuffer(A_key).reshape(n, 2)
+    b = np.frombuffer(b_key)
+    G = np.frombuffer(G_key).reshape(-1, 2)
+    g = np.frombuffer(g_key)
+    z, lam, mu = ca.SX.sym("z", 3), ca.SX.sym("lam", n), ca.SX.sym("mu", G.shape[0])
+    dist, eq, nrm = static_terms(z[0], z[1], z[2], lam, mu, A, b, G, g)
+    return ca.Function("obca_static", [z, lam, mu], [dist, eq, nrm])
+
+
+def static_block(A, b, G, g, poses, lam, mu):
+    """The static terms at many points at once: poses (3, n), lam (rows of A, n), mu (rows of G, n) ->
+    dist (1, n), eq (2, n), nrm (1, n)."""
+    A, b, G, g = (np.ascontiguousarray(q, float) for q in (A, b, G, g))
+    F = _static_fn(A.tobytes(), b.tobytes(), A.shape[0], G.tobytes(), g.tobytes()).map(lam.shape[1])
+    return F(poses, lam, mu)
+
+
+@lru_cache(maxsize=8)
+def _pair_fn(G_key: bytes, g_key: bytes) -> ca.Function:
+    G = np.frombuffer(G_key).reshape(-1, 2)
+    g = np.frombuffer(g_key)
+    m = G.shape[0]
+    zi, zj = ca.SX.sym("zi", 3), ca.SX.sym("zj", 3)
+    lij, lji, s = ca.SX.sym("lij", m), ca.SX.sym("lji", m), ca.SX.sym("s", 2)
+    dist, eq, nrm = pair_terms(zi, zj, lij, lji, s, G, g)
+    return ca.Function("obca_pair", [zi, zj, lij, lji, s], [dist, eq, nrm])
+
+
+def pair_block(G, g, zi, zj, lij, lji, s):
+    G, g = (np.ascontiguousarray(q, float) for q in (G, g))
+    return _pair_fn(G.tobytes(), g.tobytes()).map(lij.shape[1])(zi, zj, lij, lji, s)
+
+
 def obstacle_hreps(scenario: Scenario) -> list[tuple[np.ndarray, np.ndarray]]:
     return [hrep_from_vertices(o) for o in scenario.obstacles]
 
 
 # ---------------------------------------------------------------------------------------------------------
-# selections: which (obstacle or pair, point) get an OBCA block
+# points: where a block sits, as element coordinates u = t / h (columns of Z, or between them)
 # ---------------------------------------------------------------------------------------------------------
-def static_distances(scenario: Scenario, Z: np.ndarray) -> np.ndarray:
-    """Exact distance of the body at each column of Z to each obstacle: (M, npts)."""
-    P = body_vertices(scenario.vehicle, Z[0], Z[1], Z[2])
+Points = dict  # key (obstacle index, or car pair) -> sorted list of u
+
+
+def ukey(u: float) -> float:
+    return round(float(u), 9)
+
+
+def merge_points(a: Points, b: Points) -> Points:
+    out = {k: list(v) for k, v in a.items()}
+    for k, v in b.items():
+        out[k] = sorted({ukey(u) for u in out.get(k, [])} | {ukey(u) for u in v})
+    return out
+
+
+def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int) -> np.ndarray:
+    """Exact distance of the body at element coordinates us to each obstacle: (M, len(us))."""
+    z = np.asarray(states_at(ca.DM(Z), us, degree))
+    P = body_vertices(scenario.vehicle, z[0], z[1], z[2])
     return np.array([polygon_distance(P, np.asarray(o, float)[None]) for o in scenario.obstacles]).reshape(
-        len(scenario.obstacles), Z.shape[1])
+        len(scenario.obstacles), len(us))
 
 
-def static_selection(scenario: Scenario, Z: np.ndarray, margin: float | None) -> dict[int, list[int]]:
-    """obstacle index -> points whose warm-start distance is within ``margin`` (None: every point)."""
-    M, npts = len(scenario.obstacles), Z.shape[1]
+def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: float | None) -> Points:
+    """obstacle index -> the columns whose warm-start distance is within ``margin`` (None: every column)."""
+    N = (Z.shape[1] - 1) // degree
+    us = [ukey(u) for u in column_u(N, degree)]
+    M = len(scenario.obstacles)
     if margin is None:
-        return {m: list(range(npts)) for m in range(M)}
-    D = static_distances(scenario, Z)
-    return {m: [int(c) for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
+        return {m: list(us) for m in range(M)}
+    D = static_distances(scenario, Z, us, degree)
+    return {m: [us[c] for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
 
 
 @dataclass
 class StaticDuals:
     """Dual blocks of one car: per obstacle m, lambda (rows of A_m, n_m) and mu (4, n_m) at points[m]."""
 
-    points: dict[int, list[int]]
+    points: Points
     lam: dict[int, np.ndarray] = field(default_factory=dict)
     mu: dict[int, np.ndarray] = field(default_factory=dict)
 
 
-def add_static_obca(nlp: NLP, prefix: str, Z, scenario: Scenario, points: dict[int, list[int]],
-                    d_min: float | None, init: StaticDuals | None = None) -> list:
-    """Add static OBCA blocks on the symbolic (or numeric) states Z. With ``d_min`` None the distance bounds
-    are returned (for the warm start's objective) instead of constrained."""
+def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Points, d_min: float | None,
+                    init: StaticDuals | None = None) -> list:
+    """Static OBCA blocks; ``at(us)`` gives the car's states (symbolic or numeric) at element coordinates.
+    With ``d_min`` None the distance bounds are returned (for the warm start's objective) instead of
+    constrained."""
     G, g = body_hrep(scenario.vehicle)
     dists = []
-    for m, cols in points.items():
-        if not cols:
+    for m, us in points.items():
+        if not us:
             continue
         A, b = obstacle_hreps(scenario)[m]
-        lam = nlp.var(f"{prefix}lam{m}", A.shape[0], len(cols), 0.0, INF,
-                      init.lam[m] if init and m in init.lam else 0.05)
-        mu = nlp.var(f"{prefix}mu{m}", G.shape[0], len(cols), 0.0, INF,
-                     init.mu[m] if init and m in init.mu else 0.05)
-        for q, c in enumerate(cols):
-            dist, eq, nrm = static_terms(Z[0, c], Z[1, c], Z[2, c], lam[:, q], mu[:, q], A, b, G, g)
-            nlp.subject_to(eq)
-            nlp.subject_to(nrm, -INF, 1.0)
-            if d_min is None:
-                dists.append(dist)
-            else:
-                nlp.subject_to(dist, d_min, INF)
+        ok = init is not None and m in init.lam and list(init.points.get(m, [])) == list(us)
+        lam = nlp.var(f"{prefix}lam{m}", A.shape[0], len(us), 0.0, INF, init.lam[m] if ok else 0.05)
+        mu = nlp.var(f"{prefix}mu{m}", G.shape[0], len(us), 0.0, INF, init.mu[m] if ok else 0.05)
+        dist, eq, nrm = static_block(A, b, G, g, at(us)[:3, :], lam, mu)
+        nlp.subject_to(eq)
+        nlp.subject_to(nrm, -INF, 1.0)
+        if d_min is None:
+            dists.append(ca.vec(dist))
+        else:
+            nlp.subject_to(dist, d_min, INF)
     return dists
 
 
-def static_duals_from(sol: Solution, prefix: str, points: dict[int, list[int]]) -> StaticDuals:
+def static_duals_from(sol: Solution, prefix: str, points: Points) -> StaticDuals:
     out = StaticDuals({m: list(c) for m, c in points.items() if c})
     for m in out.points:
         out.lam[m] = sol.values[f"{prefix}lam{m}"]
@@ -116,10 +169,11 @@ def static_duals_from(sol: Solution, prefix: str, points: dict[int, list[int]]) 
     return out
 
 
-def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: dict[int, list[int]], config: OptConfig):
+def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, config: OptConfig) -> Problem:
     """Stage 3, H-OBCA: the trajectory Z fixed, maximise the sum of the distance bounds over the duals."""
     nlp = NLP("hobca_dual")
-    dists = add_static_obca(nlp, "", ca.DM(Z), scenario, points, None)
+    Zd = ca.DM(Z)
+    dists = add_static_obca(nlp, "", lambda us: states_at(Zd, us, config.degree), scenario, points, None)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)
 
@@ -132,37 +186,37 @@ PairKey = tuple[int, int]  # (i, j), i < j
 
 @dataclass
 class PairDuals:
-    points: dict[PairKey, list[int]]
+    points: Points
     lij: dict[PairKey, np.ndarray] = field(default_factory=dict)
     lji: dict[PairKey, np.ndarray] = field(default_factory=dict)
     s: dict[PairKey, np.ndarray] = field(default_factory=dict)
 
 
-def add_pair_obca(nlp: NLP, pose_at, points: dict[PairKey, list[int]],
-                  scenario: Scenario, d_min: float | None, init: PairDuals | None = None) -> list:
-    """Car-car blocks. ``pose_at(i, c)`` returns car i's state at joint point c (symbolic or numeric)."""
+def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: float | None,
+                  init: PairDuals | None = None) -> list:
+    """Car-car blocks. ``pose_at(i, us)`` gives car i's states at element coordinates us (symbolic or
+    numeric), held at its final state after its horizon."""
     G, g = body_hrep(scenario.vehicle)
     dists = []
-    for (i, j), cols in points.items():
-        if not cols:
+    for (i, j), us in points.items():
+        if not us:
             continue
         key = f"p{i}_{j}"
-        ok = init is not None and (i, j) in init.points and list(init.points[(i, j)]) == list(cols)
-        lij = nlp.var(f"{key}lij", 4, len(cols), 0.0, INF, init.lij[(i, j)] if ok else 0.05)
-        lji = nlp.var(f"{key}lji", 4, len(cols), 0.0, INF, init.lji[(i, j)] if ok else 0.05)
-        s = nlp.var(f"{key}s", 2, len(cols), -1.0, 1.0, init.s[(i, j)] if ok else 0.0)
-        for q, c in enumerate(cols):
-            dist, eq, nrm = pair_terms(pose_at(i, c), pose_at(j, c), lij[:, q], lji[:, q], s[:, q], G, g)
-            nlp.subject_to(eq)
-            nlp.subject_to(nrm, -INF, 1.0)
-            if d_min is None:
-                dists.append(dist)
-            else:
-                nlp.subject_to(dist, d_min, INF)
+        ok = init is not None and (i, j) in init.lij and list(init.points.get((i, j), [])) == list(us)
+        lij = nlp.var(f"{key}lij", G.shape[0], len(us), 0.0, INF, init.lij[(i, j)] if ok else 0.05)
+        lji = nlp.var(f"{key}lji", G.shape[0], len(us), 0.0, INF, init.lji[(i, j)] if ok else 0.05)
+        s = nlp.var(f"{key}s", 2, len(us), -1.0, 1.0, init.s[(i, j)] if ok else 0.0)
+        dist, eq, nrm = pair_block(G, g, pose_at(i, us)[:3, :], pose_at(j, us)[:3, :], lij, lji, s)
+        nlp.subject_to(eq)
+        nlp.subject_to(nrm, -INF, 1.0)
+        if d_min is None:
+            dists.append(ca.vec(dist))
+        else:
+            nlp.subject_to(dist, d_min, INF)
     return dists
 
 
-def pair_duals_from(sol: Solution, points: dict[PairKey, list[int]]) -> PairDuals:
+def pair_duals_from(sol: Solution, points: Points) -> PairDuals:
     out = PairDuals({k: list(c) for k, c in points.items() if c})
     for (i, j) in out.points:
         key = f"p{i}_{j}"
@@ -172,9 +226,11 @@ def pair_duals_from(sol: Solution, points: dict[PairKey, list[int]]) -> PairDual
     return out
 
 
-def build_pair_dual_ws(scenario: Scenario, pose_at, points: dict[PairKey, list[int]], config: OptConfig):
+def build_pair_dual_ws(scenario: Scenario, Zs: dict[int, np.ndarray], points: Points,
+                       config: OptConfig) -> Problem:
     """Stage 5: every car's trajectory fixed, maximise the car-car distance bounds over the duals."""
     nlp = NLP("joint_dual")
-    dists = add_pair_obca(nlp, lambda i, c: ca.DM(pose_at(i, c)), points, scenario, None)
+    Zd = {i: ca.DM(Z) for i, Z in Zs.items()}
+    dists = add_pair_obca(nlp, lambda i, us: states_at(Zd[i], us, config.degree), points, scenario, None)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from cr_opt.bezier import bezier_guess
+from cr_opt.collocation import states_at
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario
@@ -52,13 +53,14 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
 
 
 def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
-               points: dict[int, list[int]], duals: StaticDuals | None) -> Problem:
+               points: dict[int, list[float]], duals: StaticDuals | None) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
     trajectory and the H-OBCA duals."""
     nlp = NLP(f"obca_{guide.id}")
     h = config.Ts_bar / config.elements_per_step
     car = add_car(nlp, scenario, guide, config, h, "")
-    add_static_obca(nlp, "", car.Z, scenario, points, config.d_min, duals)
+    add_static_obca(nlp, "", lambda us: states_at(car.Z, us, config.degree), scenario, points, config.d_min,
+                    duals)
     prob = nlp.build(config)
     prob.set_initial("Z", Z0)
     prob.set_initial("U", U0)

@@ -1,0 +1,127 @@
+"""The single-car stages and the dual warm starts, each built and solved on its own."""
+
+import math
+
+import numpy as np
+import pytest
+from opt_helpers import DATA, exact_distance
+from scipy.integrate import solve_ivp
+
+from cr_opt.collocation import column_u, evaluate
+from cr_opt.config import OptConfig
+from cr_opt.guide import car_guide
+from cr_opt.model import bicycle_np
+from cr_opt.polytopes import body_vertices, hrep_from_vertices
+from cr_opt.stages import bezier_states, build_guided, build_obca, build_static_dual_ws, static_selection
+from cr_opt.stages.joint import build_pair_dual, pair_point_distances, pair_selection
+from cr_opt.stages.obca import pair_duals_from, static_duals_from
+from cr_opt.strategies import load_strategies
+
+CFG = OptConfig(degree=3, elements_per_step=2)
+
+
+@pytest.fixture(scope="module")
+def backout():
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    g = car_guide(s.scenario, s.states[0], 0, CFG)
+    sol = build_guided(s.scenario, g, CFG, bezier_states(s.scenario, g, CFG)).solve()
+    return s, g, sol
+
+
+def _integrate(z0, U, h, wb):
+    """Integrate the element-wise inputs exactly (RK45, tight tolerances) from z0; states at element ends."""
+    out, z = [z0], np.asarray(z0, float)
+    for j in range(U.shape[1]):
+        r = solve_ivp(lambda _t, q, u=U[:, j]: bicycle_np(q, u, wb), (0, h), z, rtol=1e-10, atol=1e-10)
+        z = r.y[:, -1]
+        out.append(z)
+    return np.array(out).T
+
+
+def test_guided_stage_meets_the_squares_the_final_box_and_the_dynamics(backout):
+    s, g, sol = backout
+    assert sol.success, sol.status
+    Z, U = sol.values["Z"], sol.values["U"]
+    E, d, wb = CFG.elements_per_step, CFG.degree, s.scenario.vehicle.wheelbase
+    tol = 1e-6
+    for k in range(g.K + 1):  # at t = k Ts: rear axle in the back square, front axle in the front square
+        x, y, psi = Z[:3, k * E * d]
+        b, f = g.back[k], g.front[k]
+        fx, fy = x + wb * math.cos(psi), y + wb * math.sin(psi)
+        assert b[0] - tol <= x <= b[1] + tol and b[2] - tol <= y <= b[3] + tol, k
+        assert f[0] - tol <= fx <= f[1] + tol and f[2] - tol <= fy <= f[3] + tol, k
+    zf = Z[:, -1]
+    assert abs(zf[2] - g.goal_psi) <= math.pi / 10 + tol and abs(zf[3]) < tol and abs(zf[4]) < tol
+    assert np.allclose(U[:, -1], 0)
+    vp = s.scenario.vehicle
+    assert np.all(Z[3] >= vp.v[0] - tol) and np.all(Z[3] <= vp.v[1] + tol)
+    assert np.all(np.abs(U[0]) <= vp.a[1] + tol) and np.all(np.abs(U[1]) <= vp.omega[1] + tol)
+    # the collocation trajectory agrees with an accurate integration of its own inputs
+    h = CFG.Ts_bar / E
+    ends = _integrate(Z[:, 0], U, h, wb)
+    assert np.max(np.hypot(*(ends[:2] - Z[:2, ::d]))) < 0.1
+
+
+def test_hobca_duals_bound_the_exact_distance(backout):
+    s, g, sol = backout
+    Z = sol.values["Z"]
+    pts = static_selection(s.scenario, Z, CFG.degree, None)
+    ws = build_static_dual_ws(s.scenario, Z, pts, CFG).solve()
+    assert ws.success
+    duals = static_duals_from(ws, "", pts)
+    A_b = [np.asarray(o, float) for o in s.scenario.obstacles]
+    P = body_vertices(s.scenario.vehicle, *Z[:3])
+    x0, x1, y0, y1 = s.scenario.vehicle.body_box()
+    gv = np.array([x1, y1, -x0, -y0])
+    for m, O in enumerate(A_b):
+        A, b = hrep_from_vertices(O)
+        lam, mu = duals.lam[m], duals.mu[m]
+        bound = np.einsum("kn,kn->n", A @ Z[:2] - b[:, None], lam) - gv @ mu
+        exact = np.array([exact_distance(P[c], O) for c in range(Z.shape[1])])
+        assert np.all(bound <= exact + 1e-3)  # weak duality
+        far = exact > 0.2
+        assert np.allclose(bound[far], exact[far], atol=2e-2)  # and tight where separated
+
+
+def test_obca_stage_is_collision_free_at_its_points(backout):
+    s, g, sol = backout
+    Z, U = sol.values["Z"], sol.values["U"]
+    pts = static_selection(s.scenario, Z, CFG.degree, None)
+    ws = build_static_dual_ws(s.scenario, Z, pts, CFG).solve()
+    ob = build_obca(s.scenario, g, CFG, Z, U, pts, static_duals_from(ws, "", pts)).solve()
+    assert ob.success, ob.status
+    Zo = ob.values["Z"]
+    P = body_vertices(s.scenario.vehicle, *Zo[:3])
+    for O in s.scenario.obstacles:
+        d = min(exact_distance(P[c], np.asarray(O, float)) for c in range(Zo.shape[1]))
+        assert d >= CFG.d_min - 1e-4
+
+
+def test_pair_selection_and_joint_duals():
+    s = load_strategies(DATA / "opt_2v_pass.json")
+    guides = {i: car_guide(s.scenario, s.states[i], i, CFG) for i in (0, 1)}
+    Zs = {i: bezier_states(s.scenario, guides[i], CFG) for i in (0, 1)}
+    every = pair_selection(s.scenario, guides, Zs, OptConfig(degree=3, elements_per_step=2, pair_margin=None))
+    N = guides[0].K * CFG.elements_per_step
+    assert every[(0, 1)] == pytest.approx(list(column_u(N, CFG.degree)[1:]))
+    near = pair_selection(s.scenario, guides, Zs, OptConfig(degree=3, elements_per_step=2, pair_margin=1.0))
+    dist = pair_point_distances(s.scenario, Zs, every, CFG.degree)[(0, 1)]
+    assert near[(0, 1)] == [u for u, dd in zip(every[(0, 1)], dist, strict=True) if dd < 1.0]
+    ws = build_pair_dual(s.scenario, Zs, every, CFG).solve()
+    assert ws.success
+    pd = pair_duals_from(ws, every)
+    # the separating-hyperplane bound never exceeds the exact distance and is tight where they are apart
+    G = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], float)
+    x0, x1, y0, y1 = s.scenario.vehicle.body_box()
+    g = np.array([x1, y1, -x0, -y0])
+    h = CFG.Ts_bar / CFG.elements_per_step
+    t = np.array(every[(0, 1)]) * h
+    zi = evaluate(Zs[0], np.zeros((2, N)), h, CFG.degree, t)[0]
+    zj = evaluate(Zs[1], np.zeros((2, N)), h, CFG.degree, t)[0]
+    for q in range(len(t)):
+        def b_of(z):
+            R = np.array([[math.cos(z[2]), -math.sin(z[2])], [math.sin(z[2]), math.cos(z[2])]])
+            return g + G @ R.T @ z[:2]
+        bound = -b_of(zi[:, q]) @ pd.lij[(0, 1)][:, q] - b_of(zj[:, q]) @ pd.lji[(0, 1)][:, q]
+        assert bound <= dist[q] + 1e-3
+        assert bound == pytest.approx(dist[q], abs=2e-2)
