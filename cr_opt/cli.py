@@ -333,6 +333,8 @@ def stage_table(stages: list[dict[str, Any]]) -> list[str]:
 
 
 def car_table(scenario, trajectories, steps: dict[int, int], verification: dict[str, Any] | None) -> list[str]:
+    from cr_opt.verify import fmt_small
+
     per_car = (verification or {}).get("details", {}).get("per_car", {})
     lines = [f"  {'car':>3} {'arrival':<7} {'steps':>5} {'horizon':>9} {'clear. static':>13} {'drift':>8}  goal"]
     for v in scenario.vehicles:
@@ -342,8 +344,9 @@ def car_table(scenario, trajectories, steps: dict[int, int], verification: dict[
         cl = pc.get("min_clearance_static")
         dr = pc.get("max_drift")
         goal = "ok" if pc.get("goal_ok") else ("n/a" if not pc else "NOT REACHED")
-        lines.append(f"  {v.id:>3} {v.on_arrival:<7} {steps.get(v.id, 0):>5} {hz:>9} "
-                     f"{'n/a' if cl is None else f'{cl:.4f} m':>13} {'n/a' if dr is None else f'{dr:.4f}':>8}  {goal}")
+        cl_s = "n/a" if cl is None else f"{cl:.4f} m"
+        dr_s = "n/a" if dr is None else fmt_small(dr)
+        lines.append(f"  {v.id:>3} {v.on_arrival:<7} {steps.get(v.id, 0):>5} {hz:>9} {cl_s:>13} {dr_s:>8}  {goal}")
     return lines
 
 

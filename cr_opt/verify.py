@@ -460,10 +460,15 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
     }
 
 
+def fmt_small(x: float) -> str:
+    """Four decimals, or two significant digits for tiny magnitudes (drifts of 1e-6 m)."""
+    return f"{x:.4f}" if x == 0 or abs(x) >= 1e-3 else f"{x:.1e}"
+
+
 def summary_lines(report: dict[str, Any]) -> list[str]:
     """A few human-readable lines for a verification report."""
     def num(x: float | None, unit: str = " m") -> str:
-        return "n/a" if x is None else f"{x:.4f}{unit}"
+        return "n/a" if x is None else fmt_small(x) + unit
 
     ok = "PASSED" if report["passed"] else "FAILED"
     lines = [f"verification {ok}: clearance static {num(report['min_clearance_static'])}, vehicles "

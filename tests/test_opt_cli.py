@@ -276,3 +276,11 @@ def test_end_to_end_fixture_solves_and_verifies(name, figures, tmp_path, capsys)
     assert tr.solved and v["passed"], v["problems"]
     assert v["min_clearance_static"] >= 0.05 - 1e-3 and v["max_drift"] < 0.1
     assert (out / "snapshots.png").exists() is figures
+
+
+def test_the_io_side_never_imports_torch():
+    code = ("import sys, cr_opt.cli, cr_opt.verify, cr_opt.trajectories, cr_opt.plots, cr_opt.animate, "
+            "cr_opt.geometry; bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'cr_torchrl')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
