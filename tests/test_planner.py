@@ -1,0 +1,302 @@
+"""The grid planner: replay-valid, optimal plans (checked against a brute-force search), no-solution
+answers, budgets, the options, the file it writes and the strip it draws."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from cr_opt.scenario import load_scenario, scenario_from_dict
+from cr_opt.strategies import load_strategies
+from cr_torchrl.grid.rules import N_ACTIONS, GridCore
+from cr_torchrl.planner import check_strategies, plan
+from cr_torchrl.planner.cli import main
+from cr_torchrl.planner.search import STEP_COST, JointSearch, handover
+
+PLAIN = {"no_handover": False, "body_clearance": 0.0}
+DEFAULTS = {"no_handover": True, "body_clearance": 0.3}
+
+
+def scenario(rows, cars):
+    """cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])]."""
+    vehicles = []
+    for k, c in enumerate(cars):
+        v = {"id": k, "start": {"front": list(c[0]), "back": list(c[1])},
+             "goal": {"front": list(c[2]), "back": list(c[3])}}
+        if len(c) > 4:
+            v["on_arrival"] = c[4]
+        vehicles.append(v)
+    return scenario_from_dict({"name": "test", "map": rows, "vehicles": vehicles})
+
+
+@pytest.fixture(scope="session")
+def parking_plans():
+    """Plans of the 1- to 4-car parking scenarios, default options and plain rules (computed once)."""
+    out = {}
+    for n in (1, 2, 3, 4):
+        for label, opts in (("default", DEFAULTS), ("plain", PLAIN)):
+            out[n, label] = plan(f"parking_{n}v", time_budget_s=60, **opts)
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+@pytest.mark.parametrize("label", ["default", "plain"])
+def test_parking_plans_are_optimal_and_replay_valid(parking_plans, n, label):
+    r = parking_plans[n, label]
+    assert r.status == "optimal", r.summary()
+    s = r.strategies
+    assert s.complete and s.makespan == r.makespan
+    rep = check_strategies(s)
+    assert rep.ok, str(rep)
+    assert rep.collisions == 0
+    if label == "default":  # the plan also keeps the options it was made under
+        assert check_strategies(s, **DEFAULTS).ok
+    assert s.source["kind"] == "planner" and s.source["optimal"] is True
+    assert s.source["makespan"] == r.makespan and s.source["expanded"] == r.expanded > 0
+    assert s.source["options"]["no_handover"] == (label == "default")
+
+
+def test_parking_4v_makespans(parking_plans):
+    # the plain grid rules: the paper's 7 steps (car 0 needs 7 moves alone, so 7 is also a lower bound)
+    assert parking_plans[4, "plain"].makespan == 7
+    # no handover and 0.3 m between car bodies cost nothing ...
+    r = plan("parking_4v", no_handover=True, body_clearance=0.3, obstacle_clearance=0.0)
+    assert r.optimal and r.makespan == 7
+    assert check_strategies(r.strategies, no_handover=True, body_clearance=0.3, obstacle_clearance=0.0).ok
+    # ... but 0.3 m to the obstacles too does: every diagonal slot entry is only 0.23 m from the parked cars
+    assert parking_plans[4, "default"].makespan == 10
+
+
+def test_plain_plan_breaks_the_options_it_was_not_asked_for(parking_plans):
+    rep = check_strategies(parking_plans[4, "plain"].strategies, **DEFAULTS)
+    assert not rep.ok and rep.step >= 1
+
+
+# -- brute force ---------------------------------------------------------------------------------------
+def brute_force(sc, step_filter=None):
+    """Exhaustive layered BFS over joint states, every 7^n joint action of every state through core.step.
+
+    Returns the lexicographically least (makespan, total moves). Per state only the first layer it is
+    reached in counts (the dynamics do not depend on t, so reaching it later can only be worse), with the
+    fewest moves within that layer."""
+    core = GridCore(sc, max_steps=10**6)
+    n, W, H = core.n, core.W, core.H
+    joint = np.array(list(itertools.product(range(N_ACTIONS), repeat=n)))
+    radix = np.array([H * W * H * 2, W * H * 2, H * 2, 2, 1])  # (fx, fy, bx, by, done) in mixed radix
+
+    def keys(st):
+        parts = np.stack([st.front[..., 0], st.front[..., 1], st.back[..., 0], st.back[..., 1], st.done], -1)
+        per_car = (parts * radix).sum(-1)
+        return (per_car * (W * H * W * H * 2) ** np.arange(n)).sum(-1)
+
+    level, moves = core.reset(1), np.zeros(1, np.int64)
+    seen = set(keys(level).tolist())
+    for t in range(1, 60):
+        if not len(moves):
+            return None
+        rep = np.repeat(np.arange(len(moves)), len(joint))
+        batch = level.index(rep)
+        acts = np.tile(joint, (len(moves), 1))
+        res = core.step(batch, acts)
+        ok = ~(res.collided | res.bounced).any(-1)
+        if step_filter is not None:
+            ok &= step_filter(batch, res, acts)
+        m = moves[rep] + ((acts != 0) & res.active).sum(-1)
+        idx = np.nonzero(ok)[0]
+        k = keys(res.state)[idx]
+        goal = res.state.done[idx].all(-1)
+        if goal.any():
+            return t, int(m[idx][goal].min())
+        order = np.lexsort((m[idx], k))
+        idx, k = idx[order], k[order]
+        first = np.ones(len(k), bool)
+        first[1:] = k[1:] != k[:-1]
+        new = np.array([kk not in seen for kk in k.tolist()], bool) & first
+        seen.update(k[new].tolist())
+        level, moves = res.state.index(idx[new]), m[idx[new]]
+    return None
+
+
+TINY_MAP = [".#..",
+            "....",
+            ".#.."]
+TINY_CARS = [((2, 0), (1, 1), (2, 2), (2, 1), "stay"),
+             ((2, 1), (3, 2), (3, 0), (2, 1), "leave"),
+             ((3, 1), (3, 0), (3, 1), (2, 0), "leave")]
+
+
+def no_handover_filter(batch, res, joint):
+    return ~handover(batch.front, batch.back, res.state.front, res.state.back, res.active & (joint != 0))
+
+
+def test_optimal_cost_matches_brute_force_on_a_small_scenario():
+    sc = scenario(TINY_MAP, TINY_CARS)
+    assert brute_force(sc) == (7, 10)
+    r = plan(sc, **PLAIN)
+    assert r.optimal and (r.makespan, r.total_moves) == (7, 10)
+    assert check_strategies(r.strategies).ok
+    # no handover costs this one a step
+    assert brute_force(sc, no_handover_filter) == (8, 10)
+    r = plan(sc, no_handover=True, body_clearance=0.0)
+    assert r.optimal and (r.makespan, r.total_moves) == (8, 10)
+    assert check_strategies(r.strategies, no_handover=True).ok
+
+
+def random_cars(rng, free, n):
+    steps = [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+
+    def pose():
+        while True:
+            b = free[rng.integers(len(free))]
+            d = steps[rng.integers(8)]
+            f = (b[0] + d[0], b[1] + d[1])
+            if f in free:
+                return f, b
+
+    cars, used = [], set()
+    for _ in range(n):
+        f, b = pose()
+        while f in used or b in used:
+            f, b = pose()
+        used |= {f, b}
+        cars.append((f, b, *pose(), ("leave", "stay")[rng.integers(2)]))
+    return cars
+
+
+def test_random_small_scenarios_match_brute_force():
+    """A differential test: plan == exhaustive search on (makespan, moves), or both find nothing."""
+    rng = np.random.default_rng(7)
+    free = scenario(TINY_MAP, TINY_CARS).free_cells()
+    statuses = set()
+    for _ in range(6):
+        sc = scenario(TINY_MAP, random_cars(rng, free, 3))
+        for opts, filt in ((PLAIN, None), ({"no_handover": True, "body_clearance": 0.0}, no_handover_filter)):
+            r = plan(sc, time_budget_s=10, **opts)
+            statuses.add(r.status)
+            assert r.status in ("optimal", "no_solution")
+            assert ((r.makespan, r.total_moves) if r.found else None) == brute_force(sc, filt)
+            if r.found:
+                assert check_strategies(r.strategies, no_handover=opts["no_handover"]).ok
+
+
+def test_parking_2v_makespan_matches_brute_force(parking_plans):
+    bf = brute_force(load_scenario("parking_2v"))
+    r = parking_plans[2, "plain"]
+    assert (r.makespan, r.total_moves) == bf
+
+
+# -- no solution, budgets ------------------------------------------------------------------------------
+def test_head_on_in_a_one_lane_corridor_has_no_solution():
+    sc = scenario(["......"], [((1, 0), (0, 0), (5, 0), (4, 0)), ((4, 0), (5, 0), (0, 0), (1, 0))])
+    r = plan(sc, **PLAIN)
+    assert r.status == "no_solution" and not r.found
+    assert "no joint plan" in r.reason
+
+
+def test_goal_unreachable_alone_has_no_solution():
+    sc = scenario(["..#..", "..#.."], [((1, 0), (0, 0), (4, 1), (3, 1))])
+    r = plan(sc, **PLAIN)
+    assert r.status == "no_solution" and "car 0 cannot reach its goal" in r.reason
+
+
+@pytest.mark.parametrize("mark", ["leave", "stay"])
+def test_a_parked_car_blocks_for_good(mark):
+    # one lane: car 1 follows car 0; once car 0 arrives it is gone (leave) or blocks the lane (stay)
+    sc = scenario(["......."], [((3, 0), (2, 0), (5, 0), (4, 0), mark), ((1, 0), (0, 0), (6, 0), (5, 0))])
+    r = plan(sc, **PLAIN)
+    if mark == "leave":
+        assert r.optimal and r.makespan == 5 and check_strategies(r.strategies).ok
+    else:
+        assert r.status == "no_solution"
+
+
+def test_cli_no_solution_exit_code(tmp_path, capsys):
+    path = tmp_path / "swap.yaml"
+    path.write_text(json.dumps({"map": ["......"], "vehicles": [
+        {"id": 0, "start": {"front": [1, 0], "back": [0, 0]}, "goal": {"front": [5, 0], "back": [4, 0]}},
+        {"id": 1, "start": {"front": [4, 0], "back": [5, 0]}, "goal": {"front": [0, 0], "back": [1, 0]}}]}))
+    assert main(["--scenario", str(path), "-o", str(tmp_path / "s.json"), "--allow-handover"]) == 1
+    assert "no_solution" in capsys.readouterr().out
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_out_of_budget_returns_best_plan_not_proven():
+    r = plan("parking_4v", node_budget=60, **DEFAULTS)
+    assert r.status in ("feasible", "budget")
+    if r.found:
+        assert not r.optimal and r.strategies.source["optimal"] is False
+        assert r.makespan >= 10
+        assert check_strategies(r.strategies, **DEFAULTS).ok
+
+
+def test_start_breaking_the_clearance_is_reported():
+    # two cars side by side in neighbouring lanes: 2.5 - 1.8 = 0.7 m apart
+    sc = scenario(["....", "...."], [((1, 0), (0, 0), (3, 0), (2, 0)), ((1, 1), (0, 1), (3, 1), (2, 1))])
+    r = plan(sc, no_handover=False, body_clearance=1.0, obstacle_clearance=0.0)
+    assert r.status == "no_solution" and "start 0.70 m apart" in r.reason
+
+
+# -- the search's pieces -------------------------------------------------------------------------------
+def test_expansion_keeps_exactly_the_collision_free_joint_moves():
+    sc = load_scenario("parking_2v")
+    js = JointSearch(sc, no_handover=False, body_clearance=0.0)
+    rows, child, moves = js.expand(js.start[None])
+    core = GridCore(sc)
+    joint = np.array(list(itertools.product(range(N_ACTIONS), repeat=2)))
+    res = core.step(core.reset(len(joint)), joint)
+    ok = ~(res.collided | res.bounced).any(-1)
+    want = {tuple(js.table.index(res.state.front[b], res.state.back[b])) for b in np.nonzero(ok)[0]}
+    assert {tuple(c) for c in child} == want
+    assert len(child) == ok.sum()  # no legal joint move is pruned before the core sees it
+    assert (moves == (joint[ok] != 0).sum(-1)).all()
+
+
+def test_handover_rule():
+    f0, b0 = np.array([[[2, 0], [4, 0]]]), np.array([[[1, 0], [3, 0]]])  # car 1 ahead of car 0, both +x
+    f1, b1 = np.array([[[3, 0], [5, 0]]]), np.array([[[2, 0], [4, 0]]])  # both move forward one cell
+    both = np.array([[True, True]])
+    assert handover(f0, b0, f1, b1, both)[0]  # car 0 enters (3, 0), which car 1 leaves
+    f1s, b1s = np.array([[[2, 0], [5, 0]]]), np.array([[[1, 0], [4, 0]]])  # car 0 waits
+    assert not handover(f0, b0, f1s, b1s, np.array([[False, True]]))[0]
+
+
+def test_step_cost_orders_makespan_first():
+    assert STEP_COST > 6 * 10_000
+
+
+# -- files ---------------------------------------------------------------------------------------------
+def test_cli_writes_strategies_and_strip(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    assert main(["--scenario", "parking_2v", "-o", str(out)]) == 0
+    s = load_strategies(out)
+    assert s.source["kind"] == "planner" and s.source["optimal"] is True
+    assert s.source["options"] == {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3,
+                                   "time_budget_s": 60.0, "node_budget": 2_000_000}
+    png = tmp_path / "s.png"
+    assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = capsys.readouterr().out
+    assert "optimal: makespan 7" in text and "car 1 (stay)" in text
+    assert main(["--check", str(out)]) == 0
+
+
+def test_cli_bad_input_is_one_line(tmp_path, capsys):
+    assert main(["--scenario", "no_such_scenario", "-o", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown scenario 'no_such_scenario'" in err[0]
+    assert main(["--scenario", "parking_1v"]) == 2
+    assert "-o/--output" in capsys.readouterr().err
+    assert main(["--scenario", "parking_1v", "-o", str(tmp_path / "s.json"), "--body-clearance", "-1"]) == 2
+
+
+def test_save_strip_handles_leave_stay_and_incomplete(tmp_path, parking_plans):
+    from cr_torchrl.viz import poses_at, save_strip
+
+    s = parking_plans[4, "plain"].strategies
+    T = s.makespan
+    at_end = poses_at(s, T + 1)
+    for k, v in enumerate(s.scenario.vehicles):
+        assert (at_end[k] is None) == (v.on_arrival == "leave")
+    assert save_strip(s, tmp_path / "a" / "strip.png", cols=3).exists()
+    s.arrived[0] = False  # an incomplete strategy (e.g. a truncated rollout) still draws
+    assert save_strip(s, tmp_path / "b.png").exists()
