@@ -69,7 +69,7 @@ class OptConfig:
     active_set: bool = True
     active_set_rounds: int = 5
     obstacle_margin: float | None = 1.0
-    dense_check_points: int = 10  # samples per finite element of the exact post-solve check
+    dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     print_level: int = 0
     ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}

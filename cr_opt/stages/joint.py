@@ -158,12 +158,13 @@ class Check:
 def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
                 U: dict[int, np.ndarray], Ts: float, config: OptConfig, pair_points: Points,
                 static_points: dict[int, Points]) -> Check:
-    """Sample every car's collocation polynomials ``dense_check_points`` times per element; wherever a
+    """Sample every car's collocation polynomials ``dense_check_points`` times per element, and at least
+    every dt / 2; wherever a
     car-car or car-obstacle distance falls below d_min - 1e-3, the worst sample of that stretch becomes a
     new block point, unless it has one already."""
     E, d = config.elements_per_step, config.degree
     h = Ts / E
-    n = config.dense_check_points
+    n = max(config.dense_check_points, int(np.ceil(h / (0.5 * config.dt))))  # finer than the output grid
 
     def bodies(i: int, u: np.ndarray) -> np.ndarray:  # evaluate() clips t to the horizon: the stay rule
         z = evaluate(Z[i], U[i], h, d, u * h)[0] if U[i].shape[1] else np.repeat(Z[i][:, :1], len(u), 1)

@@ -1,0 +1,131 @@
+"""End-to-end ``cr_opt.solve`` on small hand-written strategies (coarse collocation to stay fast)."""
+
+import math
+
+import numpy as np
+import pytest
+from opt_helpers import DATA, exact_distance
+from scipy.integrate import solve_ivp
+
+from cr_opt.config import OptConfig
+from cr_opt.model import bicycle_np
+from cr_opt.polytopes import body_vertices
+from cr_opt.solve import solve
+from cr_opt.strategies import load_strategies
+
+CFG = dict(degree=3, elements_per_step=2)
+
+
+def _clearance_static(scenario, tr, stride=1):
+    P = body_vertices(scenario.vehicle, tr.x[::stride], tr.y[::stride], tr.psi[::stride])
+    return min(exact_distance(p, np.asarray(o, float)) for p in P for o in scenario.obstacles)
+
+
+def _clearance_pair(scenario, a, b):
+    """Car-car distance on a's time grid; b held at its last pose after its end (stay) or gone (leave)."""
+    stay_b = next(v for v in scenario.vehicles if v.id == b.id).on_arrival == "stay"
+    t = a.t if stay_b else a.t[a.t <= b.t[-1] + 1e-9]
+    Pa = body_vertices(scenario.vehicle, np.interp(t, a.t, a.x), np.interp(t, a.t, a.y), np.interp(t, a.t, a.psi))
+    Pb = body_vertices(scenario.vehicle, np.interp(t, b.t, b.x), np.interp(t, b.t, b.y), np.interp(t, b.t, b.psi))
+    return min(exact_distance(p, q) for p, q in zip(Pa, Pb, strict=True))
+
+
+def _drift(tr, wb, period):
+    """Integrate the inputs (held per finite element) from the first sample; largest position error."""
+    def u_at(s):  # the sample nearest the middle of s's element carries that element's input
+        k = int(np.argmin(np.abs(tr.t - (math.floor(s / period) + 0.5) * period)))
+        return np.array([tr.a[k], tr.omega[k]])
+    z0 = np.array([tr.x[0], tr.y[0], tr.psi[0], tr.v[0], tr.delta[0]])
+    r = solve_ivp(lambda s, z: bicycle_np(z, u_at(s), wb), (0, tr.t[-1]), z0, t_eval=tr.t, max_step=period / 4,
+                  rtol=1e-8, atol=1e-8)
+    return float(np.max(np.hypot(r.y[0] - tr.x, r.y[1] - tr.y)))
+
+
+@pytest.fixture(scope="module")
+def one_car():
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    lines: list[str] = []
+    return s, solve(s, OptConfig(**CFG), progress=lines.append), lines
+
+
+def test_one_car_solves_to_a_verified_trajectory(one_car):
+    s, r, lines = one_car
+    sc = s.scenario
+    assert r.status == "solved" and r.solved
+    assert set(r.progressive) == {"bezier", "guided", "obca", "joint"}
+    tr = r.trajectories[0]
+    assert tr is r.progressive["joint"][0]
+    assert 0.5 <= r.Ts <= 10 and r.dt == 0.05
+    assert tr.t[0] == 0 and tr.t[-1] == pytest.approx(r.Ts * s.horizon(0))
+    assert np.allclose(np.diff(tr.t)[:-1], 0.05) and 0 < np.diff(tr.t)[-1] <= 0.05 + 1e-9
+    # collision-free by an exact distance, within the verification tolerance
+    assert _clearance_static(sc, tr) >= OptConfig().d_min - 1e-3
+    # bounds
+    vp = sc.vehicle
+    for name, (lo, hi) in (("v", vp.v), ("delta", vp.delta), ("a", vp.a), ("omega", vp.omega)):
+        q = getattr(tr, name)
+        assert q.min() >= lo - 1e-6 and q.max() <= hi + 1e-6, name
+    assert tr.x.min() >= sc.bounds["x"][0] - 1e-6 and tr.x.max() <= sc.bounds["x"][1] + 1e-6
+    # starts at the start pose at rest, ends in the goal box (Table 1) at rest
+    assert (tr.x[0], tr.y[0], tr.psi[0], tr.v[0]) == pytest.approx((16.25, 18.75, math.pi / 2, 0))
+    assert 27.5 <= tr.x[-1] <= 30 and 15 <= tr.y[-1] <= 17.5 and abs(tr.psi[-1]) <= math.pi / 10 + 1e-6
+    assert abs(tr.v[-1]) < 1e-6 and abs(tr.delta[-1]) < 1e-6
+    # kinematically feasible: the inputs integrate to the same path
+    assert _drift(tr, vp.wheelbase, r.Ts / CFG["elements_per_step"]) < 0.05
+    # strategy-guided: at t = k Ts the rear axle is in the back cell of step k
+    for k, st in enumerate(s.states[0]):
+        x, y = np.interp(k * r.Ts, tr.t, tr.x), np.interp(k * r.Ts, tr.t, tr.y)
+        L = sc.cell_size
+        assert st.back[0] * L - 1e-3 <= x <= (st.back[0] + 1) * L + 1e-3, k
+        assert st.back[1] * L - 1e-3 <= y <= (st.back[1] + 1) * L + 1e-3, k
+
+
+def test_one_car_records_every_stage(one_car):
+    _, r, lines = one_car
+    names = [rec.name for rec in r.stages]
+    assert names[:3] == ["bezier", "guided", "hobca_dual"] and "obca" in names and names[-1] == "joint"
+    for rec in r.stages:
+        assert rec.seconds >= 0 and rec.iterations >= 0 and rec.success, rec
+        if rec.name != "bezier":
+            assert rec.iterations > 0 and rec.objective is not None
+    assert any(line.startswith("stage guided car 0: Solve_Succeeded") and " it, " in line for line in lines)
+    assert lines[-1].startswith("result: solved")
+
+
+def test_a_failed_stage_still_returns_what_it_has():
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    r = solve(s, OptConfig(max_iter=2, **CFG))
+    assert r.status.startswith("failed:") and not r.solved
+    assert set(r.trajectories) == {0} and len(r.trajectories[0].t) > 10
+    assert any(not rec.success for rec in r.stages)
+    assert r.status == "failed:guided"
+
+
+def test_bad_input_is_an_error_naming_the_field():
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    with pytest.raises(TypeError, match="strategies"):
+        solve("strategies.json", OptConfig())
+    with pytest.raises(TypeError, match="config"):
+        solve(s, {"degree": 3})
+
+
+def test_two_cars_pruned_pairs_with_the_exact_check_match_all_pairs():
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    pruned = solve(s, OptConfig(pair_margin=1.5, active_set=True, **CFG))
+    full = solve(s, OptConfig(pair_margin=None, active_set=True, **CFG))
+    assert pruned.solved and full.solved
+    jp = [rec for rec in pruned.stages if rec.name == "joint"]
+    jf = [rec for rec in full.stages if rec.name == "joint"]
+    assert jp[0].extra["pair_points"] < jf[0].extra["pair_points"]  # the pruning did prune
+    assert pruned.Ts == pytest.approx(full.Ts, rel=1e-3)
+    for i in (0, 1):
+        a, b = pruned.trajectories[i], full.trajectories[i]
+        n = min(len(a.t), len(b.t))
+        assert np.max(np.hypot(a.x[:n] - b.x[:n], a.y[:n] - b.y[:n])) < 0.02
+    sc = s.scenario
+    d_min = OptConfig().d_min
+    tr = pruned.trajectories
+    assert _clearance_pair(sc, tr[0], tr[1]) >= d_min - 1e-3  # car 1 stays parked: checked to car 0's end
+    for i in (0, 1):
+        assert _clearance_static(sc, tr[i], stride=2) >= d_min - 1e-3
+    assert tr[1].t[-1] == pytest.approx(pruned.Ts * 5) and tr[0].t[-1] == pytest.approx(pruned.Ts * 12)
