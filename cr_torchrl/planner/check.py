@@ -11,6 +11,8 @@ clearances, as in the planner. The first offending car and step are reported.
 
 from __future__ import annotations
 
+import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from cr_opt.scenario import Pose2
-from cr_opt.strategies import Strategies, load_strategies, validate_strategies_dict
+from cr_opt.strategies import Strategies, StrategiesError, load_strategies, validate_strategies_dict
 from cr_torchrl.envs.pettingzoo_env import parallel_env
 from cr_torchrl.grid.rules import ACTION_NAMES, N_ACTIONS, STOP
 from cr_torchrl.planner.heuristics import clearance_tables, pose_table
@@ -55,10 +57,15 @@ def _cells(p: Pose2) -> str:
 def check_strategies(strategies: Strategies | str | Path | dict[str, Any], *, no_handover: bool = False,
                      body_clearance: float = 0.0, obstacle_clearance: float | None = None) -> CheckReport:
     """Replay ``strategies`` (a Strategies, a file path or a cr-strategies/1 dict) through the env."""
-    if isinstance(strategies, (str, Path)):
-        strategies = load_strategies(strategies)
-    elif isinstance(strategies, dict):
-        strategies = validate_strategies_dict(strategies)
+    if isinstance(strategies, (str, Path, dict)):
+        try:
+            strategies = (load_strategies(strategies) if not isinstance(strategies, dict)
+                          else validate_strategies_dict(strategies))
+        except StrategiesError as e:
+            report = illegal_step_report(e, strategies)
+            if report is None:
+                raise
+            return report
     car_gap, obs_gap = check_clearances(body_clearance, obstacle_clearance)
     sc = strategies.scenario
     T = strategies.makespan
@@ -154,6 +161,19 @@ def check_strategies(strategies: Strategies | str | Path | dict[str, Any], *, no
                         f"is {_cells(sc.vehicles[k].goal)}")
     report.ok = True
     return report
+
+
+def illegal_step_report(error: StrategiesError, data: str | Path | dict) -> CheckReport | None:
+    """The format check (cr_opt) refuses a file with a step that is no grid move; as a replay check that
+    is an illegal step of a car, not a bad file. None for every other format error."""
+    m = re.fullmatch(r"vehicles\[(\d+)\]\.states\[(\d+)\]", error.field)
+    if m is None or not error.problem.endswith("is not a single grid move"):
+        return None
+    if not isinstance(data, dict):
+        data = json.loads(Path(data).read_text())
+    k, step = int(m.group(1)), int(m.group(2))
+    reason = error.problem.replace("is not a single grid move", "is not one grid action")
+    return CheckReport(ok=False, car=data["vehicles"][k]["id"], step=step, reason=reason)
 
 
 def _arr(cells) -> np.ndarray:

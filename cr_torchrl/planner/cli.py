@@ -72,12 +72,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _check(args) -> int:
-    from cr_torchrl.planner.check import check_strategies
+    from cr_torchrl.planner.check import check_strategies, illegal_step_report
 
     try:
         strategies = load_strategies(args.check)
     except StrategiesError as e:
-        return _error(str(e))
+        report = illegal_step_report(e, args.check)
+        if report is None:
+            return _error(str(e))
+        print(f"{args.check}: {report}")
+        return 1
     except (FileNotFoundError, OSError) as e:
         return _error(f"{e} (fix: give a cr-strategies/1 file written by cr-plan or cr-rollout)")
     except (KeyError, TypeError, ValueError) as e:  # malformed content the format check did not name

@@ -1,0 +1,182 @@
+"""The replay check: planted illegal steps, collisions, X-crossings, missing or late arrivals, the optional
+no-handover and clearance rules, and the exit codes of ``cr-plan --check``."""
+
+import copy
+import json
+
+import pytest
+
+from cr_opt.scenario import Pose2, scenario_from_dict
+from cr_opt.strategies import Strategies, write_strategies
+from cr_torchrl.planner import check_strategies, plan
+from cr_torchrl.planner.cli import main
+
+PLAIN = {"no_handover": False, "body_clearance": 0.0}
+
+
+def P(f, b):
+    return Pose2(front=tuple(f), back=tuple(b))
+
+
+def strategies(rows, cars, paths, arrived=None):
+    """cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])], paths = per car [(f, b), ...]."""
+    vehicles = []
+    for k, c in enumerate(cars):
+        v = {"id": k, "start": {"front": list(c[0]), "back": list(c[1])},
+             "goal": {"front": list(c[2]), "back": list(c[3])}}
+        if len(c) > 4:
+            v["on_arrival"] = c[4]
+        vehicles.append(v)
+    sc = scenario_from_dict({"name": "test", "map": rows, "vehicles": vehicles})
+    states = {k: [P(*s) for s in path] for k, path in enumerate(paths)}
+    arrived = arrived or {k: states[k][-1] == sc.vehicles[k].goal for k in states}
+    return Strategies(scenario=sc, states=states, arrived=arrived, source={"kind": "manual"})
+
+
+@pytest.fixture(scope="module")
+def plan_2v():
+    return plan("parking_2v", **PLAIN).strategies
+
+
+@pytest.fixture(scope="module")
+def plan_4v():
+    return plan("parking_4v", **PLAIN).strategies
+
+
+def test_valid_plans_pass(plan_2v, plan_4v):
+    for s in (plan_2v, plan_4v):
+        rep = check_strategies(s)
+        assert rep.ok and rep.collisions == 0 and rep.makespan == s.makespan
+        assert "ok" in str(rep)
+        # the actions found reproduce every step
+        assert all(len(rep.actions[v]) == s.horizon(v) for v in s.states)
+
+
+def test_planted_illegal_step(plan_4v):
+    s = copy.deepcopy(plan_4v)
+    seq = s.states[2]
+    seq[3] = P((seq[3].front[0], seq[3].front[1] + 1), (seq[3].back[0], seq[3].back[1] + 1))  # a jump
+    rep = check_strategies(s)
+    assert not rep.ok and rep.car == 2 and rep.step == 3
+    assert "is not one grid action" in rep.reason
+
+
+def test_planted_illegal_step_in_a_file(tmp_path, plan_4v, capsys):
+    d = plan_4v.to_dict()
+    st = d["vehicles"][1]["states"]
+    st[2] = {"front": st[2]["front"], "back": [st[2]["front"][0] + 1, st[2]["front"][1] + 1]}
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    rep = check_strategies(path)
+    assert not rep.ok and (rep.car, rep.step) == (1, 2)
+    assert main(["--check", str(path)]) == 1
+    assert "car 1, step 2" in capsys.readouterr().out
+
+
+def test_planted_collision():
+    # head-on: both cars drive into cell (3, 0) at step 1
+    rows = ["......"]
+    cars = [((2, 0), (1, 0), (5, 0), (4, 0)), ((4, 0), (5, 0), (0, 0), (1, 0))]
+    s = strategies(rows, cars, [[((2, 0), (1, 0)), ((3, 0), (2, 0))], [((4, 0), (5, 0)), ((3, 0), (4, 0))]])
+    rep = check_strategies(s)
+    assert not rep.ok and (rep.car, rep.step) == (0, 1)
+    assert "collides with car 1" in rep.reason and rep.collisions == 2
+
+
+def test_planted_collision_in_a_plan(plan_4v):
+    # car 3 waits at its start instead of moving: car 2 (or another) then runs into it
+    s = copy.deepcopy(plan_4v)
+    T = s.makespan
+    start = s.states[3][0]
+    s.states[3] = [start] * (T + 1)
+    s.arrived[3] = False
+    rep = check_strategies(s)
+    assert not rep.ok and rep.step >= 1 and rep.car is not None
+    assert "collides" in rep.reason or "crosses" in rep.reason or "never arrives" in rep.reason
+
+
+def test_x_crossing():
+    rows = ["...", "..."]
+    # car 0 stands diagonally on (0,0)-(1,1); car 1 turns (FR) onto the other diagonal (1,0)-(0,1)
+    cars = [((1, 1), (0, 0), (2, 1), (1, 1)), ((1, 0), (2, 0), (2, 1), (2, 0))]
+    s = strategies(rows, cars, [[((1, 1), (0, 0))], [((1, 0), (2, 0)), ((0, 1), (1, 0))]],
+                   arrived={0: False, 1: False})
+    rep = check_strategies(s)
+    assert not rep.ok and (rep.car, rep.step) == (1, 1)
+    assert "crosses car 0 diagonally" in rep.reason and rep.actions[1] == [1]
+
+
+def test_wall_block():
+    rows = ["....", "#..."]
+    cars = [((1, 0), (2, 0), (1, 1), (2, 1))]
+    s = strategies(rows, cars, [[((1, 0), (2, 0)), ((0, 0), (1, 0))]], arrived={0: False})
+    rep = check_strategies(s)
+    assert not rep.ok and (rep.car, rep.step) == (0, 1) and "wall" in rep.reason
+
+
+def test_missing_and_late_arrival(plan_2v):
+    s = copy.deepcopy(plan_2v)
+    s.states[0] = s.states[0][:-1]  # stops one step short
+    s.arrived[0] = False
+    rep = check_strategies(s)
+    assert not rep.ok and rep.car == 0 and "never arrives" in rep.reason
+    # going on after the goal: the env has the car done (and gone) at the goal step
+    rows = ["......"]
+    cars = [((1, 0), (0, 0), (3, 0), (2, 0))]
+    s = strategies(rows, cars, [[((1, 0), (0, 0)), ((2, 0), (1, 0)), ((3, 0), (2, 0)), ((4, 0), (3, 0))]],
+                   arrived={0: False})
+    rep = check_strategies(s)
+    assert not rep.ok and (rep.car, rep.step) == (0, 2) and "is done at step 2" in rep.reason
+
+
+def test_stay_car_is_an_obstacle_and_leave_car_is_gone():
+    rows = ["......."]
+    for mark in ("leave", "stay"):
+        cars = [((3, 0), (2, 0), (4, 0), (3, 0), mark), ((1, 0), (0, 0), (6, 0), (5, 0))]
+        car1 = [((1, 0), (0, 0)), ((1, 0), (0, 0)), ((2, 0), (1, 0)), ((3, 0), (2, 0)), ((4, 0), (3, 0)),
+                ((5, 0), (4, 0)), ((6, 0), (5, 0))]
+        s = strategies(rows, cars, [[((3, 0), (2, 0)), ((4, 0), (3, 0))], car1])
+        rep = check_strategies(s)
+        if mark == "leave":
+            assert rep.ok, str(rep)
+        else:
+            assert not rep.ok and rep.car == 1 and rep.step == 3 and "collides with car 0" in rep.reason
+
+
+def test_options_no_handover_and_clearance(plan_4v):
+    assert check_strategies(plan_4v).ok  # the plain rules
+    rep = check_strategies(plan_4v, no_handover=True)
+    assert not rep.ok and "no_handover" in rep.reason
+    rep = check_strategies(plan_4v, body_clearance=0.3)
+    assert not rep.ok and "clearance 0.3" in rep.reason and rep.step >= 1
+    opts = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.0}
+    strict = plan("parking_4v", **opts).strategies
+    assert check_strategies(strict, **opts).ok
+    rep = check_strategies(strict, no_handover=True, body_clearance=0.3)  # 0.3 m to the obstacles too
+    assert not rep.ok and "from an obstacle" in rep.reason
+
+
+def test_check_takes_a_path_or_a_dict(tmp_path, plan_2v):
+    path = write_strategies(tmp_path / "s.json", plan_2v)
+    assert check_strategies(path).ok
+    assert check_strategies(json.loads(path.read_text())).ok
+
+
+def test_cli_exit_codes(tmp_path, plan_2v, capsys):
+    good = write_strategies(tmp_path / "good.json", plan_2v)
+    assert main(["--check", str(good)]) == 0
+    bad = copy.deepcopy(plan_2v)
+    bad.states[1] = bad.states[1][:-1]
+    bad.arrived[1] = False
+    badp = write_strategies(tmp_path / "bad.json", bad)
+    assert main(["--check", str(badp)]) == 1
+    out = capsys.readouterr().out
+    assert "not ok: car 1" in out
+    (tmp_path / "junk.json").write_text("{not json")
+    assert main(["--check", str(tmp_path / "junk.json")]) == 2
+    (tmp_path / "other.json").write_text(json.dumps({"format": "cr-trajectories/1"}))
+    assert main(["--check", str(tmp_path / "other.json")]) == 2
+    assert main(["--check", str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("cr-plan: error: ") for line in err)
+    assert "format" in err[1] and "missing.json" in err[2]
