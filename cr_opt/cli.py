@@ -19,6 +19,8 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from cr_opt.atomic import atomic_write_text
+
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 # config options with their own flags: flag dest -> OptConfig field
@@ -265,8 +267,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.strategies}: {e}") from None
     except Exception as e:  # noqa: BLE001 - an internal error: one line here, the traceback in a file
         out.mkdir(parents=True, exist_ok=True)
-        log = out / "error.log"
-        log.write_text(traceback.format_exc())
+        log = atomic_write_text(out / "error.log", traceback.format_exc())
         _err(f"internal error in the solver: {type(e).__name__}: {e} (traceback in {log})")
         return EXIT_FAIL
     wall = time.perf_counter() - t0
@@ -278,14 +279,18 @@ def cmd_solve(args: argparse.Namespace) -> int:
     period = input_period(result, config, stage)
     result.verification = run_verification(result.scenario, result.trajectories, config.d_min, result.Ts, period)
     out.mkdir(parents=True, exist_ok=True)
-    path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(), input_period=period)
     extra = {"source_stage": stage, "wall_seconds": round(wall, 3), "strategies_file": str(args.strategies)}
-    _amend(path, extra)
+    path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(), input_period=period,
+                              extra=extra)
     files = [path]
-    data = plot_data(result, config.to_dict())
-    figs, warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
-                                   figures=not args.no_figures, gif=not args.no_gif, d_min=config.d_min)
-    files += figs
+    warnings: list[str] = []
+    if result.trajectories:
+        data = plot_data(result, config.to_dict())
+        figs, warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
+                                       figures=not args.no_figures, gif=not args.no_gif, d_min=config.d_min)
+        files += figs
+    else:
+        warnings.append("no trajectories: no figures")
     print_summary(result, stage, wall, files, warnings)
     if not result.solved:
         _err(f"the solve failed ({result.status}; see the stage table); wrote what exists to {out}")
@@ -294,15 +299,6 @@ def cmd_solve(args: argparse.Namespace) -> int:
         _err(f"the trajectories do not pass verification; wrote them to {path}")
         return EXIT_FAIL
     return EXIT_OK
-
-
-def _amend(path: Path, extra: dict[str, Any]) -> None:
-    """Add fields to a written trajectories file (re-validated, re-written atomically)."""
-    from cr_opt.trajectories import write_trajectories
-
-    d = json.loads(path.read_text())
-    d.update(extra)
-    write_trajectories(path, d)
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -103,8 +103,8 @@ def _traj_dict(tr: CarTrajectory, decimals: int | None = None) -> dict[str, Any]
 
 def result_to_dict(result: OptResult, *, config: dict[str, Any] | None = None,
                    input_period: float | None = None, verification: dict[str, Any] | None = None,
-                   include_progressive: bool = True) -> dict[str, Any]:
-    """The ``cr-trajectories/1`` dict of an :class:`OptResult`."""
+                   include_progressive: bool = True, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``cr-trajectories/1`` dict of an :class:`OptResult` (``extra``: more top-level fields)."""
     ver = verification if verification is not None else result.verification
     d: dict[str, Any] = {
         "format": FORMAT,
@@ -121,6 +121,10 @@ def result_to_dict(result: OptResult, *, config: dict[str, Any] | None = None,
         "input_hold": {"period": input_period},
         "created": {"utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "by": "cr_opt"},
     }
+    for k, v in (extra or {}).items():
+        if k in REQUIRED:
+            raise ValueError(f"extra field {k!r} would replace a {FORMAT} field")
+        d[k] = v
     if include_progressive and result.progressive:
         d["progressive"] = {name: [_traj_dict(tr, 4) for _, tr in sorted(cars.items())]
                             for name, cars in result.progressive.items()}

@@ -137,6 +137,23 @@ def test_failed_solve_writes_what_exists_and_exits_1(monkeypatch, strategies_fil
     assert tr.extra["source_stage"] == "guided" and (out / "snapshots.png").exists()
 
 
+def test_failed_solve_without_trajectories(monkeypatch, strategies_file, tmp_path, capsys):
+    def nothing(strategies):
+        res = make_result(strategies.scenario, {}, Ts=TS, strategies=strategies, status="failed:guided",
+                          stages=[StageRecord("guided", "Restoration_Failed", 80, 1.0, success=False)])
+        res.Ts = None
+        return res
+
+    install(monkeypatch, nothing)
+    out = tmp_path / "out"
+    assert main(["solve", str(strategies_file), "-o", str(out), "-q"]) == 1
+    cap = capsys.readouterr()
+    assert "failed:guided" in cap.err and "no trajectories" in cap.out
+    tr = load_trajectories(out / "trajectories.json")
+    assert tr.status == "failed:guided" and tr.vehicles == {} and tr.verification is None
+    assert [p.name for p in out.iterdir()] == ["trajectories.json"]
+
+
 def test_solved_but_unverified_exits_1(monkeypatch, strategies_file, tmp_path, capsys):
     def collide(strategies):
         res = solved(strategies)
