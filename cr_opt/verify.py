@@ -465,7 +465,7 @@ def fmt_small(x: float) -> str:
     return f"{x:.4f}" if x == 0 or abs(x) >= 1e-3 else f"{x:.1e}"
 
 
-def summary_lines(report: dict[str, Any]) -> list[str]:
+def summary_lines(report: dict[str, Any], max_problems: int = 8) -> list[str]:
     """A few human-readable lines for a verification report."""
     def num(x: float | None, unit: str = " m") -> str:
         return "n/a" if x is None else fmt_small(x) + unit
@@ -475,5 +475,8 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
              f"{num(report['min_clearance_vehicles'])} (d_min {report.get('d_min', '?')}), max drift "
              f"{num(report['max_drift'])}, bounds {'ok' if report['bounds_ok'] else 'VIOLATED'}, goals "
              f"{'ok' if report['goals_ok'] else 'NOT REACHED'}"]
-    lines += [f"  - {p}" for p in report.get("problems", [])]
+    probs = report.get("problems", [])
+    lines += [f"  - {p}" for p in probs[:max_problems]]
+    if len(probs) > max_problems:
+        lines.append(f"  - ... and {len(probs) - max_problems} more (see the report's problems and details)")
     return lines
