@@ -253,9 +253,9 @@ def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bo
     while heap:
         if expanded >= node_budget or time.monotonic() > deadline:
             return _Outcome(None, None, False, expanded, generated)
-        f0 = heap[0][0]
+        f0, h0 = heap[0][0], heap[0][1]
         take = []
-        while heap and heap[0][0] == f0 and len(take) < batch:
+        while heap and heap[0][0] == f0 and heap[0][1] == h0 and len(take) < batch:
             _, _, nid = heapq.heappop(heap)
             key = int(js.key(nodes.codes[nid]))
             if nodes.g[nid] > best_g.get(key, nodes.g[nid]):
