@@ -151,14 +151,6 @@ def _progress_printer(quiet: bool):
     return say
 
 
-def source_stage(result) -> str | None:
-    """Which progressive stage the final trajectories are (by identity), if any."""
-    for name, cars in result.progressive.items():
-        if cars and all(cars.get(i) is tr for i, tr in result.trajectories.items()):
-            return name
-    return None
-
-
 def input_period(result, config, stage: str | None) -> float | None:
     """Inputs are held per finite element of Ts / elements_per_step, except for the Bezier guess."""
     if stage == "bezier" or result.Ts is None:
@@ -272,7 +264,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         return EXIT_FAIL
     wall = time.perf_counter() - t0
 
-    from cr_opt.plots import plot_data
+    from cr_opt.plots import plot_data, source_stage
     from cr_opt.trajectories import write_trajectories
 
     stage = source_stage(result)

@@ -59,9 +59,19 @@ class PlotData:
     progressive: dict[str, dict[int, CarTrajectory]] = field(default_factory=dict)
     Ts_bar: float = 3.0  # RL-step time of the single-car stages
     shrink: float = 0.5
+    failed: dict[tuple[str, int | None], str] = field(default_factory=dict)  # (stage, car) -> IPOPT status
+    source_stage: str | None = None  # the stage the final trajectories come from
 
     def end_time(self) -> float:
         return max((tr.end_time for tr in self.trajectories.values()), default=0.0)
+
+
+def source_stage(result: OptResult) -> str | None:
+    """Which progressive stage an OptResult's final trajectories are (by identity), if any."""
+    for name, cars in result.progressive.items():
+        if cars and result.trajectories and all(cars.get(i) is tr for i, tr in result.trajectories.items()):
+            return name
+    return None
 
 
 def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
@@ -82,9 +92,12 @@ def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
                 states = validate_strategies_dict(strat, source="<trajectories.strategies>").states
             except StrategiesError:
                 states = {}
+    stages = [st.to_dict() if hasattr(st, "to_dict") else st for st in (obj.stages or [])]
+    failed = {(st["name"], st.get("vehicle")): st["status"] for st in stages if not st.get("success", True)}
+    src = source_stage(obj) if isinstance(obj, OptResult) else (getattr(obj, "extra", {}) or {}).get("source_stage")
     return PlotData(scenario=obj.scenario, trajectories=dict(trajs), Ts=obj.Ts, status=obj.status, states=states,
                     progressive=dict(obj.progressive or {}), Ts_bar=float(cfg.get("Ts_bar", 3.0)),
-                    shrink=float(cfg.get("shrink", 0.5)))
+                    shrink=float(cfg.get("shrink", 0.5)), failed=failed, source_stage=src)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -252,9 +265,12 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
     final = data.trajectories.get(vid)
     panels: list[tuple[str, CarTrajectory | None, float | None]] = []
     for key, title in PROGRESSIVE_STAGES:
-        panels.append((title, data.progressive.get(key, {}).get(vid), data.Ts_bar))
+        bad = data.failed.get((key, vid))
+        panels.append((title + (f"\n(not converged: {bad})" if bad else ""),
+                       data.progressive.get(key, {}).get(vid), data.Ts_bar))
     final_ts = data.Ts if data.Ts else data.Ts_bar
-    panels.append(("Poses along the trajectory", final, final_ts))
+    src = f" (stage {data.source_stage})" if data.source_stage not in (None, "joint") else ""
+    panels.append(("Poses along the trajectory" + src, final, final_ts))
     trs = [p[1] for p in panels if p[1] is not None]
     box = _region(sc, trs, states) if trs else view_box(sc)
     w = box[1] - box[0]
@@ -283,7 +299,7 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
                          zorder=3 + 0.01 * n_g, label=str(j0) if j0 == j1 else f"{j0}-{j1}", arrow=False)
             draw_path(ax, sc, tr, None, lw=1.2)
         set_view(ax, box)
-        ax.set_title(f"({letters[n]}) {title}", fontsize=10)
+        ax.set_title(f"({letters[n]}) {title}", fontsize=10, color="#a00000" if "not converged" in title else "k")
         if n >= 2:
             ax.set_xlabel("x [m]", fontsize=8)
         if n % 2 == 0:
