@@ -1,10 +1,11 @@
 """Benchmark of the grid planner: wall time, expanded nodes, makespan and proven optimality, 1 to 4 cars.
 
-    python scripts/bench_plan.py [--budget 60] [--repeat 1] [--batches 1,16,64,256]
+    python scripts/bench_plan.py [--budget 60] [--repeat 1] [--batches 1,64,256]
 
 Rows: every parking scenario under the cr-plan defaults (no handover, 0.3 m body clearance to cars and
 obstacles), with the obstacle clearance off (cars only), and under the plain grid rules. Then the batch size
-of the expansion (nodes whose joint actions go through one core.step call) on parking_4v. Timings are the
+of the expansion (nodes whose joint actions go through one core.step call) on parking_4v, and
+the full joint expansion against operator decomposition. Timings are the
 best of --repeat runs; the machine may be shared.
 """
 
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budget", type=float, default=60.0, help="time budget per plan (s)")
     ap.add_argument("--repeat", type=int, default=1, help="runs per row; the fastest is shown")
-    ap.add_argument("--batches", default="1,16,64,256", help="batch sizes to compare on parking_4v")
+    ap.add_argument("--batches", default="1,64,256", help="batch sizes to compare on parking_4v")
     ap.add_argument("--cars", default="1,2,3,4", help="which parking_<n>v scenarios")
     args = ap.parse_args(argv)
 
@@ -56,6 +57,20 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r.makespan if r.found else '-':>8} {r.total_moves if r.found else '-':>5} "
                   f"{'yes' if r.optimal else 'no':>7} {'ok' if replay else 'FAIL':>6}")
             sys.stdout.flush()
+    print()
+    print("expansion: full joint (all joint actions of a node in one core.step) vs operator decomposition")
+    print(f"{'scenario':<11} {'options':<10} {'expansion':<9} {'wall s':>7} {'expanded':>9} {'generated':>10} "
+          f"{'makespan':>8}")
+    for n in (int(c) for c in args.cars.split(",")):
+        if n < 3:
+            continue
+        for label, opts in VARIANTS[::2]:
+            for expansion in ("joint", "od"):
+                wall, r = run(f"parking_{n}v", args.repeat, time_budget_s=args.budget, expansion=expansion, **opts)
+                ok &= r.optimal
+                print(f"parking_{n}v  {label:<10} {expansion:<9} {wall:>7.2f} {r.expanded:>9} {r.generated:>10} "
+                      f"{r.makespan if r.found else '-':>8}")
+                sys.stdout.flush()
     if args.batches:
         print()
         print("batch size of the expansion (nodes per core.step call), parking_4v:")

@@ -172,12 +172,14 @@ def test_random_small_scenarios_match_brute_force():
     for _ in range(6):
         sc = scenario(TINY_MAP, random_cars(rng, free, 3))
         for opts, filt in ((PLAIN, None), ({"no_handover": True, "body_clearance": 0.0}, no_handover_filter)):
-            r = plan(sc, time_budget_s=10, **opts)
-            statuses.add(r.status)
-            assert r.status in ("optimal", "no_solution")
-            assert ((r.makespan, r.total_moves) if r.found else None) == brute_force(sc, filt)
-            if r.found:
-                assert check_strategies(r.strategies, no_handover=opts["no_handover"]).ok
+            want = brute_force(sc, filt)
+            for expansion in ("joint", "od"):
+                r = plan(sc, time_budget_s=10, expansion=expansion, **opts)
+                statuses.add(r.status)
+                assert r.status in ("optimal", "no_solution")
+                assert ((r.makespan, r.total_moves) if r.found else None) == want, expansion
+                if r.found:
+                    assert check_strategies(r.strategies, no_handover=opts["no_handover"]).ok
 
 
 def test_parking_2v_makespan_matches_brute_force(parking_plans):
@@ -250,6 +252,13 @@ def test_expansion_keeps_exactly_the_collision_free_joint_moves():
     assert {tuple(c) for c in child} == want
     assert len(child) == ok.sum()  # no legal joint move is pruned before the core sees it
     assert (moves == (joint[ok] != 0).sum(-1)).all()
+
+
+def test_operator_decomposition_agrees_on_parking_3v():
+    for opts in (PLAIN, DEFAULTS):
+        a, b = plan("parking_3v", **opts), plan("parking_3v", expansion="od", **opts)
+        assert a.optimal and b.optimal and (a.makespan, a.total_moves) == (b.makespan, b.total_moves)
+        assert check_strategies(b.strategies, **opts).ok
 
 
 def test_handover_rule():

@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a separate distance (m) to the obstacles (default: the body clearance)")
     p.add_argument("--budget", type=float, metavar="SECONDS", default=60.0, help="time budget (default 60)")
     p.add_argument("--nodes", type=int, metavar="N", default=2_000_000, help="node budget (default 2,000,000)")
+    p.add_argument("--expansion", choices=("joint", "od"), default="joint",
+                   help="full joint expansion (default) or operator decomposition; same optimum")
     p.add_argument("-q", "--quiet", action="store_true", help="print only the summary line")
     return p
 
@@ -113,7 +115,8 @@ def _plan(args) -> int:
                   f"{info['f_makespan']} (weight {info['weight']:g})", file=sys.stderr)
 
     try:
-        result = plan(scenario, time_budget_s=args.budget, node_budget=args.nodes, progress=progress, **opts)
+        result = plan(scenario, time_budget_s=args.budget, node_budget=args.nodes, expansion=args.expansion,
+                      progress=progress, **opts)
     except ValueError as e:
         return _error(str(e))
     print(f"{scenario.name}: {result.summary()}")

@@ -166,6 +166,67 @@ class JointSearch:
         child = np.where(res.state.done[ok], self.P, new_pose)
         return rows[ok][keep], child[keep], moving[keep].sum(-1)
 
+    # -- operator decomposition ----------------------------------------------------------------------
+    # A node (codes, acts, k): the joint state at time t, and the actions chosen in step t -> t+1 for
+    # cars 0..k-1. A full joint state has k = 0. Each level assigns one more car; a partial assignment is
+    # checked in the core with the cars still to move taken off the map (they may yet move away, so only
+    # the assigned cars can rule it out, which keeps the check a relaxation of the full one); the last
+    # car's assignment steps everyone through the core exactly as ``expand`` does.
+    def od_key(self, codes: np.ndarray, acts: np.ndarray, k: np.ndarray) -> np.ndarray:
+        assigned = self._car[None, :] < k[:, None]
+        acode = (np.where(assigned, acts, 0) * N_ACTIONS ** self._car).sum(-1)
+        return self.key(codes) + (self.P + 1) ** self.n * (k + (self.n + 1) * acode)
+
+    def od_heuristic(self, codes: np.ndarray, acts: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """Full nodes: ``heuristic``. Partial ones: assigned cars from where their action takes them,
+        the others from where they are, one step less for the makespan (this step is paid already)."""
+        assigned = self._car[None, :] < k[:, None]
+        d_now = self.dist[self._car, codes]
+        tgt = np.stack([np.where(codes[:, i] == self.P, self.P,
+                                 np.where(self.moves[i].arrives[np.minimum(codes[:, i], self.P - 1), acts[:, i]],
+                                          self.P, self.moves[i].target[np.minimum(codes[:, i], self.P - 1),
+                                                                       acts[:, i]]))
+                        for i in range(self.n)], -1)
+        d_next = self.dist[self._car, tgt]
+        span = np.where(assigned, d_next, np.maximum(d_now - 1, 0)).max(-1)
+        moves = np.where(assigned, d_next, d_now).sum(-1)
+        partial = STEP_COST * span + moves
+        return np.where(k == 0, self.heuristic(codes), partial)
+
+    def od_expand(self, codes: np.ndarray, acts: np.ndarray, k: np.ndarray):
+        """Assign car k its next action in every node of the batch (one core.step for all rows)."""
+        n = self.n
+        legal_k = np.stack([self.legal[int(kk)][c] for kk, c in zip(k, codes[np.arange(len(k)), k])])  # [K, 7]
+        rows, a = np.nonzero(legal_k)
+        c, kk = codes[rows], k[rows]
+        new_acts = acts[rows].copy()
+        new_acts[np.arange(len(rows)), kk] = a
+        assigned = self._car[None, :] <= kk[:, None]
+        act = np.where(assigned, new_acts, STOP)
+        state = self.grid_state(c)
+        last = kk == n - 1
+        state.present &= assigned | state.done | last[:, None]  # cars still to move are off the map
+        res = self.core.step(state, act)
+        ok = ~((res.collided | res.bounced) & assigned).any(-1)
+        moving = res.active & (act != STOP)
+        cost = np.where(kk == 0, STEP_COST, 0) + moving[np.arange(len(rows)), kk]
+        child, cacts, ck = c.copy(), np.where(assigned, new_acts, 0), kk + 1
+        full = np.nonzero(ok & last)[0]
+        if len(full):
+            nf, nb = res.state.front[full], res.state.back[full]
+            keep = np.ones(len(full), bool)
+            if self.no_handover:
+                keep &= ~handover(state.front[full], state.back[full], nf, nb, moving[full])
+            new_pose = self.table.index(nf, nb)
+            if self.tables is not None:
+                shown = (res.state.present | res.terminated)[full]
+                keep &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance,
+                                     self._pair)
+            ok[full[~keep]] = False
+            child[full] = np.where(res.state.done[full], self.P, new_pose)
+            cacts[full], ck[full] = 0, 0
+        return rows[ok], child[ok], cacts[ok], ck[ok], cost[ok]
+
 
 def handover(front0, back0, front1, back1, moving) -> np.ndarray:
     """[B]: some car enters a cell that another car leaves in the same step."""
@@ -202,29 +263,34 @@ def clearance_ok(tables, pose: np.ndarray, shown: np.ndarray, clearance: float, 
 
 
 class _Nodes:
-    """Growing arrays of search nodes."""
+    """Growing arrays of search nodes: the cars' codes, and (operator decomposition only) the actions
+    assigned so far in the current step and how many cars have one (``k``; 0 for a full joint state)."""
 
     def __init__(self, n: int, cap: int = 1 << 14):
         self.codes = np.zeros((cap, n), np.int64)
+        self.acts = np.zeros((cap, n), np.int64)
+        self.k = np.zeros(cap, np.int64)
         self.g = np.zeros(cap, np.int64)
         self.parent = np.zeros(cap, np.int64)
         self.size = 0
 
-    def add(self, codes: np.ndarray, g: np.ndarray, parent: np.ndarray) -> np.ndarray:
+    def add(self, codes, acts, k, g, parent) -> np.ndarray:
         m = len(codes)
         while self.size + m > len(self.g):
-            self.codes = np.concatenate([self.codes, np.zeros_like(self.codes)])
-            self.g = np.concatenate([self.g, np.zeros_like(self.g)])
-            self.parent = np.concatenate([self.parent, np.zeros_like(self.parent)])
+            for name in ("codes", "acts", "k", "g", "parent"):
+                a = getattr(self, name)
+                setattr(self, name, np.concatenate([a, np.zeros_like(a)]))
         ids = np.arange(self.size, self.size + m)
-        self.codes[ids], self.g[ids], self.parent[ids] = codes, g, parent
+        self.codes[ids], self.acts[ids], self.k[ids], self.g[ids], self.parent[ids] = codes, acts, k, g, parent
         self.size += m
         return ids
 
     def path(self, node: int) -> list[np.ndarray]:
+        """The full joint states (k = 0) from the root to ``node``."""
         out = []
         while node >= 0:
-            out.append(self.codes[node].copy())
+            if self.k[node] == 0:
+                out.append(self.codes[node].copy())
             node = int(self.parent[node])
         return out[::-1]
 
@@ -239,14 +305,17 @@ class _Outcome:
 
 
 def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bound: int | None,
-           batch: int, first_goal: bool, progress: Callable[[dict], None] | None) -> _Outcome:
+           batch: int, first_goal: bool, progress: Callable[[dict], None] | None, od: bool = False) -> _Outcome:
     """(Weighted) A*. ``bound``: prune nodes whose f is not below it. ``first_goal``: stop at the first
-    goal generated (greedy), instead of the first goal popped (optimal with weight 1)."""
-    nodes = _Nodes(js.n)
-    start = js.start[None]
-    (root,) = nodes.add(start, np.zeros(1, np.int64), np.full(1, -1))
-    best_g: dict[int, int] = {int(js.key(start)[0]): 0}
-    h0 = int(js.heuristic(start)[0])
+    goal generated (greedy), instead of the first goal popped (optimal with weight 1). ``od``: operator
+    decomposition (one car's action per search level) instead of the full joint expansion."""
+    n = js.n
+    nodes = _Nodes(n)
+    zero = np.zeros((1, n), np.int64)
+    k0 = np.zeros(1, np.int64)
+    (root,) = nodes.add(js.start[None], zero, k0, k0, np.full(1, -1))
+    best_g: dict[int, int] = {int(js.od_key(js.start[None], zero, k0)[0]): 0}
+    h0 = int(js.heuristic(js.start[None])[0])
     heap: list[tuple[float, int, int]] = [(weight * h0, h0, int(root))]
     expanded = generated = 0
     last_report = time.monotonic()
@@ -257,7 +326,7 @@ def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bo
         take = []
         while heap and heap[0][0] == f0 and heap[0][1] == h0 and len(take) < batch:
             _, _, nid = heapq.heappop(heap)
-            key = int(js.key(nodes.codes[nid]))
+            key = int(js.od_key(nodes.codes[nid][None], nodes.acts[nid][None], nodes.k[nid][None])[0])
             if nodes.g[nid] > best_g.get(key, nodes.g[nid]):
                 continue  # a better path to this state was found after this entry was pushed
             if key == js.goal_key:
@@ -267,38 +336,40 @@ def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bo
             continue
         ids = np.array(take)
         expanded += len(ids)
-        rows, child, nmov = js.expand(nodes.codes[ids])
+        if od:
+            rows, child, cacts, ck, cost = js.od_expand(nodes.codes[ids], nodes.acts[ids], nodes.k[ids])
+        else:
+            rows, child, nmov = js.expand(nodes.codes[ids])
+            cacts, ck, cost = np.zeros_like(child), np.zeros(len(child), np.int64), STEP_COST + nmov
         generated += len(rows)
         if not len(rows):
             continue
-        g = nodes.g[ids][rows] + STEP_COST + nmov
-        keys = js.key(child)
+        g = nodes.g[ids][rows] + cost
+        keys = js.od_key(child, cacts, ck)
         order = np.lexsort((g, keys))  # per key, the cheapest first
-        keys, g, child, par = keys[order], g[order], child[order], ids[rows][order]
         first = np.ones(len(keys), bool)
-        first[1:] = keys[1:] != keys[:-1]
-        keys, g, child, par = keys[first], g[first], child[first], par[first]
-        h = js.heuristic(child)
+        first[1:] = keys[order][1:] != keys[order][:-1]
+        sel = order[first]
+        keys, g, child, cacts, ck, par = keys[sel], g[sel], child[sel], cacts[sel], ck[sel], ids[rows][sel]
+        h = js.od_heuristic(child, cacts, ck) if od else js.heuristic(child)
         f = g + weight * h
-        if bound is not None:
-            keep = f < bound
-            keys, g, child, par, h, f = keys[keep], g[keep], child[keep], par[keep], h[keep], f[keep]
-        fresh = np.zeros(len(keys), bool)
+        keep = f < bound if bound is not None else np.ones(len(f), bool)
         kl, gl = keys.tolist(), g.tolist()
-        for m in range(len(kl)):
+        for m in np.nonzero(keep)[0].tolist():
             old = best_g.get(kl[m])
             if old is None or gl[m] < old:
                 best_g[kl[m]] = gl[m]
-                fresh[m] = True
-        if not fresh.any():
+            else:
+                keep[m] = False
+        if not keep.any():
             continue
-        new_ids = nodes.add(child[fresh], g[fresh], par[fresh])
+        new_ids = nodes.add(child[keep], cacts[keep], ck[keep], g[keep], par[keep])
         if first_goal:
-            at_goal = np.nonzero(keys[fresh] == js.goal_key)[0]
+            at_goal = np.nonzero(keys[keep] == js.goal_key)[0]
             if len(at_goal):
                 nid = int(new_ids[at_goal[0]])
                 return _Outcome(nodes.path(nid), int(nodes.g[nid]), False, expanded, generated)
-        for fv, hv, nid in zip(f[fresh].tolist(), h[fresh].tolist(), new_ids.tolist()):
+        for fv, hv, nid in zip(f[keep].tolist(), h[keep].tolist(), new_ids.tolist()):
             heapq.heappush(heap, (fv, hv, nid))
         if progress is not None and time.monotonic() - last_report > 1.0:
             last_report = time.monotonic()
@@ -324,7 +395,8 @@ def _strategies(js: JointSearch, path: list[np.ndarray], source: dict) -> Strate
 
 def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, body_clearance: float = 0.3,
          obstacle_clearance: float | None = None, time_budget_s: float = 60.0, node_budget: int = 2_000_000,
-         batch: int = 64, greedy_share: float = 0.2, progress: Callable[[dict], None] | None = None) -> PlanResult:
+         batch: int = 64, greedy_share: float = 0.2, expansion: str = "joint",
+         progress: Callable[[dict], None] | None = None) -> PlanResult:
     """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
 
     ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
@@ -334,6 +406,9 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
     t0 = time.monotonic()
     sc = load_scenario(scenario)
     car_gap, obs_gap = check_clearances(body_clearance, obstacle_clearance)
+    if expansion not in ("joint", "od"):
+        raise ValueError(f"expansion must be 'joint' or 'od', got {expansion!r}")
+    od = expansion == "od"
     options = {"no_handover": bool(no_handover), "body_clearance": car_gap, "obstacle_clearance": obs_gap,
                "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
     js = JointSearch(sc, no_handover=no_handover, body_clearance=car_gap, obstacle_clearance=obs_gap)
@@ -365,13 +440,13 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
     # 1. a quick plan (weighted A*, first goal generated) as incumbent and fallback
     g_out = _astar(js, weight=4.0, deadline=t0 + greedy_share * time_budget_s,
                    node_budget=max(1, int(greedy_share * node_budget)), bound=None, batch=batch,
-                   first_goal=True, progress=progress)
+                   first_goal=True, progress=progress, od=od)
     if g_out.exhausted:  # the whole reachable joint space was searched without reaching the goal
         return result("no_solution", expanded=g_out.expanded, generated=g_out.generated,
                       reason="no joint plan exists: every reachable joint state was searched")
     # 2. A*, pruned by the incumbent
     a_out = _astar(js, weight=1.0, deadline=deadline, node_budget=node_budget - g_out.expanded,
-                   bound=g_out.cost, batch=batch, first_goal=False, progress=progress)
+                   bound=g_out.cost, batch=batch, first_goal=False, progress=progress, od=od)
     expanded, generated = g_out.expanded + a_out.expanded, g_out.generated + a_out.generated
     if a_out.path is not None:
         return result("optimal", a_out.path, a_out.cost, expanded, generated)
