@@ -74,6 +74,16 @@ def source_stage(result: OptResult) -> str | None:
     return None
 
 
+def _raw_states(strat: dict[str, Any]) -> dict[int, list[Pose2]]:
+    out: dict[int, list[Pose2]] = {}
+    try:
+        for v in strat.get("vehicles", []):
+            out[int(v["id"])] = [Pose2(tuple(s["front"]), tuple(s["back"])) for s in v["states"]]
+    except (KeyError, TypeError, ValueError):
+        return {}
+    return out
+
+
 def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
     """A :class:`PlotData` from an OptResult or a :class:`cr_opt.trajectories.Trajectories`."""
     from cr_opt.strategies import StrategiesError, validate_strategies_dict
@@ -90,8 +100,8 @@ def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
         if isinstance(strat, dict):
             try:
                 states = validate_strategies_dict(strat, source="<trajectories.strategies>").states
-            except StrategiesError:
-                states = {}
+            except StrategiesError:  # draw what the file says, even if it is not a valid strategy
+                states = _raw_states(strat)
     stages = [st.to_dict() if hasattr(st, "to_dict") else st for st in (obj.stages or [])]
     failed = {(st["name"], st.get("vehicle")): st["status"] for st in stages if not st.get("success", True)}
     src = source_stage(obj) if isinstance(obj, OptResult) else (getattr(obj, "extra", {}) or {}).get("source_stage")
