@@ -5,9 +5,16 @@ A node holds one code per car: its pose index while it drives, or ``P`` once it 
 car is then gone, a ``stay`` car stands on its goal for good). Nodes are expanded in batches: every joint
 action of every node in the batch (the product of each car's legal single-car actions, done cars Stop)
 goes through ONE batched :meth:`GridCore.step` call, and the successors in which no car collided or
-bounced are kept. Optional constraints on top of the plain rules make plans physically plausible:
-``no_handover`` (no car enters a cell that another car leaves in the same step) and ``body_clearance``
-(the car bodies at their nominal poses keep this distance from each other and from the obstacles).
+bounced are kept (``expansion="od"``: operator decomposition instead, one car's action per search level,
+measured about as fast on parking_4v; see scripts/bench_plan.py). Optional constraints on top of the plain
+rules make plans physically plausible: ``no_handover`` (no car enters a cell that another car leaves in the
+same step) and ``body_clearance`` (the car bodies at the nominal poses of every grid state keep this
+distance from each other and, unless ``obstacle_clearance`` gives another, from the obstacles; a ``leave``
+car counts at its arrival step and is gone after it).
+
+On parking_4v the plain optimum is 7 steps, and so it stays with no handover and 0.3 m between the car
+bodies; 0.3 m to the obstacles as well costs 3 steps (makespan 10), because a car turning diagonally into
+or out of a slot stands only 0.23 m from the parked cars beside it.
 
 Cost of a step: ``STEP_COST + (number of cars that moved)``, so that the makespan dominates and the total
 moves break ties. The heuristic is ``STEP_COST * max_i d_i + sum_i d_i`` with ``d_i`` the BFS distance of
@@ -34,6 +41,7 @@ from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
 from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, clearance_tables, pose_table
 
 STEP_COST = 1 << 20  # > any number of moves in a plan, so the makespan is compared first
+MAX_STORED = 5_000_000  # stored search nodes (~0.5 GB with the open list and the table): a memory budget
 MAX_CARS = 6  # 7^6 joint actions per node is the most one batched expansion handles comfortably
 
 
@@ -320,7 +328,7 @@ def _astar(js: JointSearch, weight: float, deadline: float, node_budget: int, bo
     expanded = generated = 0
     last_report = time.monotonic()
     while heap:
-        if expanded >= node_budget or time.monotonic() > deadline:
+        if expanded >= node_budget or time.monotonic() > deadline or nodes.size > MAX_STORED:
             return _Outcome(None, None, False, expanded, generated)
         f0, h0 = heap[0][0], heap[0][1]
         take = []
@@ -399,6 +407,8 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
          progress: Callable[[dict], None] | None = None) -> PlanResult:
     """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
 
+    ``no_handover``, ``body_clearance`` (m, car to car and, by default, car to obstacle) and
+    ``obstacle_clearance`` (m, None: the body clearance) are the extra constraints of the module doc.
     ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
     at most ``greedy_share`` of the budget first finds some plan; A* then proves (or improves) it. Returns
     the best plan found, with ``status`` telling whether it is proven optimal.
