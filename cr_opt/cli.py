@@ -19,6 +19,8 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cr_opt.atomic import atomic_write_text
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -209,6 +211,30 @@ def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: b
     return written, warnings
 
 
+def _finite(tr) -> bool:
+    from cr_opt.result import SIGNALS
+
+    return all(bool(np.all(np.isfinite(np.asarray(getattr(tr, k), float)))) for k in ("t",) + SIGNALS)
+
+
+def _drop_nonfinite(result) -> list[str]:
+    """Cars whose arrays hold NaN or inf (a diverged solve) cannot be stored or verified: drop them, and a
+    'solved' result with such a car becomes failed:nonfinite. Returns the warnings."""
+    warnings = []
+    bad = sorted(i for i, tr in result.trajectories.items() if not _finite(tr))
+    if bad:
+        result.trajectories = {i: tr for i, tr in result.trajectories.items() if i not in bad}
+        warnings.append(f"car(s) {bad}: the final trajectories hold NaN/inf values and were left out")
+        if result.solved:
+            result.status = "failed:nonfinite"
+    for name, cars in list(result.progressive.items()):
+        badp = sorted(i for i, tr in cars.items() if not _finite(tr))
+        if badp:
+            result.progressive[name] = {i: tr for i, tr in cars.items() if i not in badp}
+            warnings.append(f"stage {name}: car(s) {badp} hold NaN/inf values and were left out of the file")
+    return warnings
+
+
 def _name_car_and_step(e: Exception, path: str) -> str:
     """A strategies error, with 'car <id>, step <k>' spelled out when the field is vehicles[i].states[k]."""
     import re
@@ -268,6 +294,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from cr_opt.trajectories import write_trajectories
 
     stage = source_stage(result)
+    warnings = _drop_nonfinite(result)
     period = input_period(result, config, stage)
     result.verification = run_verification(result.scenario, result.trajectories, config.d_min, result.Ts, period)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,12 +302,12 @@ def cmd_solve(args: argparse.Namespace) -> int:
     path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(), input_period=period,
                               extra=extra)
     files = [path]
-    warnings: list[str] = []
     if result.trajectories:
         data = plot_data(result, config.to_dict())
-        figs, warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
-                                       figures=not args.no_figures, gif=not args.no_gif, d_min=config.d_min)
+        figs, fig_warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
+                                           figures=not args.no_figures, gif=not args.no_gif, d_min=config.d_min)
         files += figs
+        warnings += fig_warnings
     else:
         warnings.append("no trajectories: no figures")
     print_summary(result, stage, wall, files, warnings)

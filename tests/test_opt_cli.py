@@ -154,6 +154,23 @@ def test_failed_solve_without_trajectories(monkeypatch, strategies_file, tmp_pat
     assert [p.name for p in out.iterdir()] == ["trajectories.json"]
 
 
+def test_nonfinite_arrays_are_left_out_not_fatal(monkeypatch, strategies_file, tmp_path, capsys):
+    def diverged(strategies):
+        res = solved(strategies)
+        t1 = res.trajectories[1]
+        res.trajectories[1] = dataclasses.replace(t1, v=t1.v * float("nan"))
+        res.progressive = {"guided": dict(res.trajectories)}
+        return res
+
+    install(monkeypatch, diverged)
+    out = tmp_path / "out"
+    assert main(["solve", str(strategies_file), "-o", str(out), "--no-gif", "-q"]) == 1
+    cap = capsys.readouterr()
+    assert "NaN/inf" in cap.out and "failed:nonfinite" in cap.err
+    tr = load_trajectories(out / "trajectories.json")
+    assert tr.status == "failed:nonfinite" and set(tr.vehicles) == {0} and set(tr.progressive["guided"]) == {0}
+
+
 def test_solved_but_unverified_exits_1(monkeypatch, strategies_file, tmp_path, capsys):
     def collide(strategies):
         res = solved(strategies)
