@@ -51,31 +51,44 @@ def _view(scenario) -> tuple[int, int, int, int]:
             max(min(ys) - 1, 0), min(max(ys) + 1, scenario.height - 1))
 
 
-def save_strip(strategies: Strategies, path: str | Path, cols: int | None = None) -> Path:
-    """Draw one panel per grid step (0 .. makespan) and write the PNG atomically to ``path``."""
+def panel_steps(makespan: int, max_panels: int) -> list[int]:
+    """Every step 0 .. makespan, or ``max_panels`` of them evenly spread (first and last included)."""
+    if makespan + 1 <= max_panels:
+        return list(range(makespan + 1))
+    return sorted({round(i * makespan / (max_panels - 1)) for i in range(max_panels)})
+
+
+def save_strip(strategies: Strategies, path: str | Path, cols: int | None = None, max_panels: int = 48) -> Path:
+    """Draw one panel per grid step (0 .. makespan) and write the PNG atomically to ``path``.
+
+    A long strategy (e.g. a rollout that never arrives, up to the 500-step limit) gets ``max_panels``
+    panels at evenly spread steps, each labelled with its step."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
 
     sc = strategies.scenario
-    steps = strategies.makespan + 1
-    cols = max(1, min(cols or min(steps, 4), steps))
+    shown_steps = panel_steps(strategies.makespan, max(2, max_panels))
+    steps = len(shown_steps)
+    cols = max(1, min(cols or min(steps, 4 if steps <= 12 else 6 if steps <= 30 else 8), steps))
     rows = math.ceil(steps / cols)
     x0, x1, y0, y1 = _view(sc)
     wc, hc = x1 - x0 + 1, y1 - y0 + 1
     scale = 0.28  # inches per cell
-    fig = Figure(figsize=(cols * wc * scale + 0.2, rows * (hc * scale + 0.35) + 0.5))
+    fig_h = rows * (hc * scale + 0.35) + 0.5
+    fig = Figure(figsize=(cols * wc * scale + 0.2, fig_h))
     FigureCanvasAgg(fig)  # no pyplot: no global state, works without a display
     axes = fig.subplots(rows, cols, squeeze=False)
     walls = np.array(sc.wall_grid(), dtype=bool)  # [W, H]
     img = np.where(walls[x0:x1 + 1, y0:y1 + 1].T[..., None], WALL_COLOR, FREE_COLOR)  # [y, x, 3]
     done_at = {v.id: (len(strategies.states[v.id]) - 1 if strategies.arrived[v.id] else None)
                for v in sc.vehicles}
-    for t in range(rows * cols):
-        ax = axes[t // cols][t % cols]
+    for panel in range(rows * cols):
+        ax = axes[panel // cols][panel % cols]
         ax.set_axis_off()
-        if t >= steps:
+        if panel >= steps:
             continue
+        t = shown_steps[panel]
         ax.imshow(img, origin="lower", extent=(x0, x1 + 1, y0, y1 + 1), interpolation="nearest")
         for x in range(x0, x1 + 2):
             ax.plot([x, x], [y0, y1 + 1], color=GRID_COLOR, lw=0.3)
@@ -116,6 +129,8 @@ def save_strip(strategies: Strategies, path: str | Path, cols: int | None = None
         title += ", proven optimal" if src.get("optimal") else ", not proven optimal"
     if not strategies.complete:
         title += ", incomplete"
+    if steps < strategies.makespan + 1:
+        title += f" ({steps} of {strategies.makespan + 1} steps shown)"
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout(pad=0.3, h_pad=0.4, w_pad=0.3)
+    fig.tight_layout(pad=0.3, h_pad=0.4, w_pad=0.3, rect=(0, 0, 1, 1 - 0.3 / fig_h))  # room for the title
     return atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150))

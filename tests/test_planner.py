@@ -1,6 +1,7 @@
 """The grid planner: replay-valid, optimal plans (checked against a brute-force search), no-solution
 answers, budgets, the options, the file it writes and the strip it draws."""
 
+import copy
 import itertools
 import json
 
@@ -301,11 +302,17 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
 def test_save_strip_handles_leave_stay_and_incomplete(tmp_path, parking_plans):
     from cr_torchrl.viz import poses_at, save_strip
 
-    s = parking_plans[4, "plain"].strategies
+    s = copy.deepcopy(parking_plans[4, "plain"].strategies)  # the fixture is shared: draw on a copy
     T = s.makespan
     at_end = poses_at(s, T + 1)
     for k, v in enumerate(s.scenario.vehicles):
         assert (at_end[k] is None) == (v.on_arrival == "leave")
     assert save_strip(s, tmp_path / "a" / "strip.png", cols=3).exists()
     s.arrived[0] = False  # an incomplete strategy (e.g. a truncated rollout) still draws
-    assert save_strip(s, tmp_path / "b.png").exists()
+    s.states[0] = s.states[0] + [s.states[0][-2]] * 60  # ... even a long one, as a sample of its steps
+    assert save_strip(s, tmp_path / "b.png", max_panels=12).exists()
+    from cr_torchrl.viz import panel_steps
+
+    assert panel_steps(7, 48) == list(range(8))
+    steps = panel_steps(66, 12)
+    assert steps[0] == 0 and steps[-1] == 66 and len(steps) == 12
