@@ -224,13 +224,17 @@ def test_cli_no_solution_exit_code(tmp_path, capsys):
     assert not (tmp_path / "s.json").exists()
 
 
-def test_out_of_budget_returns_best_plan_not_proven():
-    r = plan("parking_4v", node_budget=60, **DEFAULTS)
-    assert r.status in ("feasible", "budget")
-    if r.found:
-        assert not r.optimal and r.strategies.source["optimal"] is False
-        assert r.makespan >= 10
-        assert check_strategies(r.strategies, **DEFAULTS).ok
+def test_out_of_budget_returns_best_plan_not_proven(tmp_path, capsys):
+    # the quick weighted-A* pass finds a plan within 20% of the nodes; the proof needs ~1800 nodes
+    r = plan("parking_4v", node_budget=200, **DEFAULTS)
+    assert r.status == "feasible" and r.found and not r.optimal
+    assert r.strategies.source["optimal"] is False and r.strategies.source["status"] == "feasible"
+    assert r.makespan >= 10 and check_strategies(r.strategies, **DEFAULTS).ok
+    r = plan("parking_4v", node_budget=10, **DEFAULTS)
+    assert r.status == "budget" and not r.found and "not proven impossible" in r.reason
+    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "10", "-q"]) == 1
+    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "200", "-q"]) == 0
+    assert "feasible" in capsys.readouterr().out
 
 
 def test_start_breaking_the_clearance_is_reported():

@@ -470,4 +470,4 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
                       reason="budget ran out before optimality was proven")
     return result("budget", expanded=expanded, generated=generated,
                   reason=f"no plan found within the budget ({time_budget_s:g} s, {node_budget} nodes); "
-                         "not proven impossible (raise --budget)")
+                         "not proven impossible (raise --budget or --nodes)")
