@@ -109,6 +109,11 @@ class JointSearch:
         self.legal = [np.vstack([m.legal, np.eye(1, N_ACTIONS, STOP, dtype=bool)]) for m in self.moves]
         self.dist = np.stack([np.append(m.dist, 0) for m in self.moves])  # [n, P + 1]
         self.joint = np.stack(np.meshgrid(*[np.arange(N_ACTIONS)] * n, indexing="ij"), -1).reshape(-1, n)
+        if n * np.log2(P + 1) > 62:  # the state keys are int64
+            raise ValueError(f"{scenario.name}: {n} cars on {P} poses each is too large a joint state for the "
+                             "planner")
+        # operator decomposition keys also hold the actions assigned so far
+        self.od_ok = n * np.log2(P + 1) + np.log2(n + 1) + n * np.log2(N_ACTIONS) <= 62
         self.radix = (P + 1) ** np.arange(n, dtype=np.int64)
         self.goal_key = int(P * self.radix.sum())
         self.start = np.array([self.table.index_of(v.start) for v in scenario.vehicles], dtype=np.int64)
@@ -422,6 +427,8 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
     options = {"no_handover": bool(no_handover), "body_clearance": car_gap, "obstacle_clearance": obs_gap,
                "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
     js = JointSearch(sc, no_handover=no_handover, body_clearance=car_gap, obstacle_clearance=obs_gap)
+    if od and not js.od_ok:
+        raise ValueError(f"{sc.name}: too many cars for expansion='od' (its keys overflow); use 'joint'")
     deadline = t0 + time_budget_s
 
     def result(status, path=None, cost=None, expanded=0, generated=0, reason=""):
@@ -441,7 +448,7 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
 
     for i, v in enumerate(sc.vehicles):
         if js.dist[i, js.start[i]] >= UNREACHABLE:
-            extra = "" if js.tables is None and not no_handover else " under the chosen options"
+            extra = "" if js.tables is None else " within the obstacle clearance"
             return result("no_solution", reason=f"car {v.id} cannot reach its goal even alone{extra}")
     why = js.start_problem()
     if why:
