@@ -84,15 +84,15 @@ def test_planted_collision():
 
 
 def test_planted_collision_in_a_plan(plan_4v):
-    # car 3 waits at its start instead of moving: car 2 (or another) then runs into it
+    # car 3 waits at its start instead of moving: another car then runs into it
     s = copy.deepcopy(plan_4v)
     T = s.makespan
     start = s.states[3][0]
     s.states[3] = [start] * (T + 1)
     s.arrived[3] = False
     rep = check_strategies(s)
-    assert not rep.ok and rep.step >= 1 and rep.car is not None
-    assert "collides" in rep.reason or "crosses" in rep.reason or "never arrives" in rep.reason
+    assert not rep.ok and rep.step >= 1 and rep.car != 3 and rep.collisions >= 1
+    assert "car 3" in rep.reason and ("collides" in rep.reason or "crosses" in rep.reason)
 
 
 def test_x_crossing():
