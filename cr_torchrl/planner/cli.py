@@ -89,7 +89,10 @@ def _check(args) -> int:
     except (KeyError, TypeError, ValueError) as e:  # malformed content the format check did not name
         return _error(f"{args.check}: not a valid cr-strategies/1 file ({type(e).__name__}: {e})")
     opts = _options(args, CHECK_DEFAULTS)
-    report = check_strategies(strategies, **opts)
+    try:
+        report = check_strategies(strategies, **opts)
+    except ValueError as e:  # e.g. more cars than the env has colours for
+        return _error(f"{args.check}: cannot replay: {e}")
     print(f"{args.check}: {report}")
     if not args.quiet and report.ok:
         print(f"  collisions 0; options {json.dumps(opts)}")
