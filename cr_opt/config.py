@@ -46,7 +46,10 @@ class OptConfig:
     Car-car constraints of the joint stage: a pair (i, j) at a collocation point gets its block only where
     the warm start puts the two bodies within ``pair_margin`` metres (None: every pair and point). With
     ``active_set`` the solution is then checked exactly on a dense grid, violated pairs/points are added
-    and the problem re-solved, at most ``active_set_rounds`` times. ``obstacle_margin`` does the same for
+    and the problem re-solved, at most ``active_set_rounds`` times (a violation adds blocks at the midpoints
+    between the collocation columns of its element; elements where the warm start comes within
+    ``tight_margin`` of d_min get them from the start). The NLPs require ``d_min + clearance_margin`` at
+    their points, so that the clearance between points stays above d_min - 1e-3. ``obstacle_margin`` does the same for
     the static obstacles (None: every obstacle at every point).
     """
 
@@ -56,6 +59,8 @@ class OptConfig:
     Ts_bounds: tuple[float, float] = (0.5, 10.0)
     shrink: float = 0.5
     d_min: float = 0.05
+    clearance_margin: float = 0.005  # the NLPs ask d_min + this at their points: room for dips between them
+    tight_margin: float = 0.1  # m, where a warm start is within d_min + this, blocks also sit between columns
     cost: str = "paper"
     final: str = "paper"
     final_heading_tol: float = math.pi / 10
@@ -111,6 +116,8 @@ class OptConfig:
         for n in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "final_heading_tol"):
             pos_num(n)
         pos_num("shrink", allow_zero=True)
+        pos_num("clearance_margin", allow_zero=True)
+        pos_num("tight_margin", allow_zero=True)
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
         if self.shrink >= 1.25:

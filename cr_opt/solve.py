@@ -17,13 +17,14 @@ from cr_opt.collocation import evaluate
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
 from cr_opt.result import CarTrajectory, OptResult, StageRecord
-from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_check, pair_selection
+from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_check, pair_selection, tight_points
 from cr_opt.stages.nlp import Solution
 from cr_opt.stages.obca import (
     PairDuals,
+    Points,
     StaticDuals,
     build_static_dual_ws,
-    merge_points,
+    new_points,
     pair_duals_from,
     static_duals_from,
     static_selection,
@@ -113,7 +114,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         for i in ids:
             sol = build(i).solve()
             record(name, sol, i)
-            Z[i], U[i], sols[i] = sol.values["Z"], sol.values["U"], sol
+            Z[i], U[i], sols[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"], sol
             ok &= sol.success
             progressive[name][i] = resample(i, Z[i], U[i], h_bar, config)
         return Z, U, sols, ok
@@ -124,7 +125,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         best = ("guided", progressive["guided"], config.Ts_bar)
 
     # 3. H-OBCA duals against the static obstacles
-    static_pts: dict[int, dict[int, list[float]]] = {}
+    static_pts: dict[int, Points] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
         static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin)
@@ -136,24 +137,32 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     if ok:
         best = ("obca", progressive["obca"], config.Ts_bar)
     for i in ids:
-        static_duals[i] = static_duals_from(sols[i], "", static_pts[i])
+        static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
             more = static_selection(scenario, Zo[i], config.degree, config.obstacle_margin)
-            merged = merge_points(static_pts[i], more)
-            if merged != static_pts[i]:
-                static_pts[i] = merged
-                static_duals[i] = _static_ws(scenario, Zo[i], merged, config, record, i)
+            add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=1)
+            if add:
+                static_pts[i] = {**static_pts[i], **add}
+                static_duals[i] = _join(static_duals[i], _static_ws(scenario, Zo[i], add, config, record, i))
 
-    # 5. car-car duals
+    # 5. car-car duals (and blocks between the columns wherever a warm start is tight)
     pair_pts = pair_selection(scenario, guides, Zo, config)
+    if config.tight_margin > 0:
+        tight_static, tight_pairs = tight_points(scenario, guides, Zo, config, static_pts, pair_pts, tag=2)
+        pair_pts = {**pair_pts, **tight_pairs}
+        for i, add in tight_static.items():
+            static_pts[i] = {**static_pts[i], **add}
+            static_duals[i] = _join(static_duals[i], _static_ws(scenario, Zo[i], add, config, record, i))
     pair_duals = _pair_ws(scenario, Zo, pair_pts, config, record)
 
-    # 6. joint, with the exact check and re-solve
+    # 6. joint, with the exact check and re-solve; later rounds add blocks and start from the last round's
+    # primal-dual solution
     init = JointInit(Zo, Uo, static_duals, pair_duals, config.Ts_bar)
     Ts = None
-    joint_ok = False
+    joint_ok = joint_solved = False
+    warm = None
     for rnd in range(config.active_set_rounds + 1):
-        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init)
+        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm)
         sol = prob.solve()
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())
@@ -165,33 +174,33 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         Ts = float(sol.values["Ts"][0, 0])
         h = Ts / config.elements_per_step
         progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
-        chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts)
+        chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
         records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
                                  min_clearance_static=_finite(chk.min_static))
+        joint_solved = True
         if not config.active_set or chk.clean:
             joint_ok = True  # clean, or the check is off
             break
         if rnd == config.active_set_rounds:
-            break  # violations left and no rounds left
+            say("stage joint: violations left after the last round (active_set_rounds)")
+            break
         say(f"stage joint: exact check adds {sum(map(len, chk.new_pairs.values()))} car-car and "
             f"{sum(len(c) for p in chk.new_static.values() for c in p.values())} static points")
         sd: dict[int, StaticDuals | None] = {}
         for i in ids:
-            old = static_duals_from(sol, f"c{i}", static_pts[i])
+            sd[i] = static_duals_from(sol, f"c{i}", static_pts[i])
             if i in chk.new_static:
-                static_pts[i] = merge_points(static_pts[i], chk.new_static[i])
-                sd[i] = _static_ws(scenario, Z[i], static_pts[i], config, record, i)
-            else:
-                sd[i] = old
-        old_pairs = pair_duals_from(sol, pair_pts)
+                static_pts[i] = {**static_pts[i], **chk.new_static[i]}
+                sd[i] = _join(sd[i], _static_ws(scenario, Z[i], chk.new_static[i], config, record, i))
+        pd = pair_duals_from(sol, pair_pts)
         if chk.new_pairs:
-            pair_pts = merge_points(pair_pts, chk.new_pairs)
-            pd = _pair_ws(scenario, Z, pair_pts, config, record)
-        else:
-            pd = old_pairs
+            pair_pts = {**pair_pts, **chk.new_pairs}
+            pd = _join(pd, _pair_ws(scenario, Z, chk.new_pairs, config, record))
         init = JointInit(Z, U, sd, pd, Ts)
-    if joint_ok:
+        warm = sol
+    if joint_solved:  # even with violations left, the converged joint solve beats the earlier stages
         best = ("joint", progressive["joint"], Ts)
+    if joint_ok:
         status = "solved"
     else:
         failed.append("joint")
@@ -199,6 +208,18 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     say(f"result: {status} (trajectories from stage {best[0]}, Ts = {best[2]:.3f} s)")
     return OptResult(scenario=scenario, strategies=strategies, status=status, Ts=best[2], dt=config.dt,
                      stages=records, trajectories=dict(best[1]), progressive=progressive)
+
+
+def _join(a, b):
+    """Dual warm starts of disjoint block sets, as one."""
+    if a is None or b is None:
+        return a if b is None else b
+    out = type(a)({**a.points, **b.points})
+    for f in vars(a):
+        if f != "points":
+            getattr(out, f).update(getattr(a, f))
+            getattr(out, f).update(getattr(b, f))
+    return out
 
 
 def _finite(x: float) -> float | None:

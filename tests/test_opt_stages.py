@@ -41,7 +41,7 @@ def _integrate(z0, U, h, wb):
 def test_guided_stage_meets_the_squares_the_final_box_and_the_dynamics(backout):
     s, g, sol = backout
     assert sol.success, sol.status
-    Z, U = sol.values["Z"], sol.values["U"]
+    Z, U = sol.values["c0Z"], sol.values["c0U"]
     E, d, wb = CFG.elements_per_step, CFG.degree, s.scenario.vehicle.wheelbase
     tol = 1e-6
     for k in range(g.K + 1):  # at t = k Ts: rear axle in the back square, front axle in the front square
@@ -64,7 +64,7 @@ def test_guided_stage_meets_the_squares_the_final_box_and_the_dynamics(backout):
 
 def test_hobca_duals_bound_the_exact_distance(backout):
     s, g, sol = backout
-    Z = sol.values["Z"]
+    Z = sol.values["c0Z"]
     pts = static_selection(s.scenario, Z, CFG.degree, None)
     ws = build_static_dual_ws(s.scenario, Z, pts, CFG).solve()
     assert ws.success
@@ -75,7 +75,7 @@ def test_hobca_duals_bound_the_exact_distance(backout):
     gv = np.array([x1, y1, -x0, -y0])
     for m, O in enumerate(A_b):
         A, b = hrep_from_vertices(O)
-        lam, mu = duals.lam[m], duals.mu[m]
+        lam, mu = duals.lam[(m, 0)], duals.mu[(m, 0)]
         bound = np.einsum("kn,kn->n", A @ Z[:2] - b[:, None], lam) - gv @ mu
         exact = np.array([exact_distance(P[c], O) for c in range(Z.shape[1])])
         assert np.all(bound <= exact + 1e-3)  # weak duality
@@ -85,12 +85,12 @@ def test_hobca_duals_bound_the_exact_distance(backout):
 
 def test_obca_stage_is_collision_free_at_its_points(backout):
     s, g, sol = backout
-    Z, U = sol.values["Z"], sol.values["U"]
+    Z, U = sol.values["c0Z"], sol.values["c0U"]
     pts = static_selection(s.scenario, Z, CFG.degree, None)
     ws = build_static_dual_ws(s.scenario, Z, pts, CFG).solve()
     ob = build_obca(s.scenario, g, CFG, Z, U, pts, static_duals_from(ws, "", pts)).solve()
     assert ob.success, ob.status
-    Zo = ob.values["Z"]
+    Zo = ob.values["c0Z"]
     P = body_vertices(s.scenario.vehicle, *Zo[:3])
     for O in s.scenario.obstacles:
         d = min(exact_distance(P[c], np.asarray(O, float)) for c in range(Zo.shape[1]))
@@ -103,10 +103,10 @@ def test_pair_selection_and_joint_duals():
     Zs = {i: bezier_states(s.scenario, guides[i], CFG) for i in (0, 1)}
     every = pair_selection(s.scenario, guides, Zs, OptConfig(degree=3, elements_per_step=2, pair_margin=None))
     N = guides[0].K * CFG.elements_per_step
-    assert every[(0, 1)] == pytest.approx(list(column_u(N, CFG.degree)[1:]))
+    assert every[(0, 1, 0)] == pytest.approx(list(column_u(N, CFG.degree)[1:]))
     near = pair_selection(s.scenario, guides, Zs, OptConfig(degree=3, elements_per_step=2, pair_margin=1.0))
-    dist = pair_point_distances(s.scenario, Zs, every, CFG.degree)[(0, 1)]
-    assert near[(0, 1)] == [u for u, dd in zip(every[(0, 1)], dist, strict=True) if dd < 1.0]
+    dist = pair_point_distances(s.scenario, Zs, every, CFG.degree)[(0, 1, 0)]
+    assert near[(0, 1, 0)] == [u for u, dd in zip(every[(0, 1, 0)], dist, strict=True) if dd < 1.0]
     ws = build_pair_dual(s.scenario, Zs, every, CFG).solve()
     assert ws.success
     pd = pair_duals_from(ws, every)
@@ -115,13 +115,13 @@ def test_pair_selection_and_joint_duals():
     x0, x1, y0, y1 = s.scenario.vehicle.body_box()
     g = np.array([x1, y1, -x0, -y0])
     h = CFG.Ts_bar / CFG.elements_per_step
-    t = np.array(every[(0, 1)]) * h
+    t = np.array(every[(0, 1, 0)]) * h
     zi = evaluate(Zs[0], np.zeros((2, N)), h, CFG.degree, t)[0]
     zj = evaluate(Zs[1], np.zeros((2, N)), h, CFG.degree, t)[0]
     for q in range(len(t)):
         def b_of(z):
             R = np.array([[math.cos(z[2]), -math.sin(z[2])], [math.sin(z[2]), math.cos(z[2])]])
             return g + G @ R.T @ z[:2]
-        bound = -b_of(zi[:, q]) @ pd.lij[(0, 1)][:, q] - b_of(zj[:, q]) @ pd.lji[(0, 1)][:, q]
+        bound = -b_of(zi[:, q]) @ pd.lij[(0, 1, 0)][:, q] - b_of(zj[:, q]) @ pd.lji[(0, 1, 0)][:, q]
         assert bound <= dist[q] + 1e-3
         assert bound == pytest.approx(dist[q], abs=2e-2)

@@ -5,6 +5,8 @@ Ts_bar: 3.0               # s, fixed RL-step duration of the single-car stages; 
 Ts_bounds: [0.5, 10.0]    # s, bounds on the shared Ts of the joint stage
 shrink: 0.5               # m, inward shrink of the strategy-guided squares
 d_min: 0.05               # m, minimum clearance
+clearance_margin: 0.005   # m, the NLPs ask d_min + this at their points (room for dips between them)
+tight_margin: 0.1         # m, blocks between columns too where a warm start is within d_min + this
 cost: paper               # paper: delta^2 + v^2 omega^2 + a^2 + 1 | authors: a^2 + v^2 omega^2 + delta^2, + T^2
 final: paper              # paper: Table 1 box (goal back cell, heading +- final_heading_tol) | authors
 final_heading_tol: 0.3141592653589793   # rad, pi/10

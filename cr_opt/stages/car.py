@@ -82,13 +82,13 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
     Z = nlp.var(zn, NX, npts, lb, ub)
     U = nlp.var(un, 2, N, ulb, uub)
     fdyn = bicycle(vp.wheelbase)
-    nlp.subject_to(dynamics_residuals(Z, U, h, fdyn, d))
+    nlp.subject_to(dynamics_residuals(Z, U, h, fdyn, d), name=f"{prefix}dyn")
     wb = vp.wheelbase
     if guide.K:  # front axle in the front square at t = k Ts
         cols = [k * E * d for k in range(1, guide.K + 1)]
         sq = np.array(guide.front[1:])
-        nlp.subject_to(Z[0, cols] + wb * ca.cos(Z[2, cols]), sq[:, 0], sq[:, 1])
-        nlp.subject_to(Z[1, cols] + wb * ca.sin(Z[2, cols]), sq[:, 2], sq[:, 3])
+        nlp.subject_to(Z[0, cols] + wb * ca.cos(Z[2, cols]), sq[:, 0], sq[:, 1], name=f"{prefix}front_x")
+        nlp.subject_to(Z[1, cols] + wb * ca.sin(Z[2, cols]), sq[:, 2], sq[:, 3], name=f"{prefix}front_y")
     if N:
         nlp.f = nlp.f + quadrature(Z, U, h, running_cost(config), d)
         if config.cost == "authors":

@@ -19,7 +19,7 @@ from cr_opt.guide import CarGuide
 from cr_opt.polytopes import body_vertices, polygon_distance
 from cr_opt.scenario import Scenario
 from cr_opt.stages.car import add_car
-from cr_opt.stages.nlp import NLP, Problem
+from cr_opt.stages.nlp import NLP, Problem, Solution
 from cr_opt.stages.obca import (
     PairDuals,
     Points,
@@ -27,6 +27,8 @@ from cr_opt.stages.obca import (
     add_pair_obca,
     add_static_obca,
     build_pair_dual_ws,
+    new_points,
+    static_distances,
     ukey,
 )
 
@@ -50,7 +52,7 @@ def pair_extent(gi: CarGuide, gj: CarGuide, Ni: int, Nj: int) -> int:
 
 
 def pair_candidates(guides: dict[int, CarGuide], Zs: dict[int, np.ndarray], degree: int) -> Points:
-    """Every joint column at which a pair may meet (u = 0, the grid-legal start, excluded)."""
+    """(i, j) -> every joint column at which the pair may meet (u = 0, the grid-legal start, excluded)."""
     ids = sorted(guides)
     out = {}
     for a, i in enumerate(ids):
@@ -64,26 +66,27 @@ def pair_candidates(guides: dict[int, CarGuide], Zs: dict[int, np.ndarray], degr
 def pair_point_distances(scenario: Scenario, Zs: dict[int, np.ndarray], points: Points, degree: int):
     """Exact body distance of each pair at its points."""
     out = {}
-    for (i, j), us in points.items():
+    for key, us in points.items():
+        i, j = key[0], key[1]
         if not us:
-            out[(i, j)] = np.zeros(0)
+            out[key] = np.zeros(0)
             continue
         zi = np.asarray(states_at(ca.DM(Zs[i]), us, degree))
         zj = np.asarray(states_at(ca.DM(Zs[j]), us, degree))
-        out[(i, j)] = polygon_distance(body_vertices(scenario.vehicle, *zi[:3]),
+        out[key] = polygon_distance(body_vertices(scenario.vehicle, *zi[:3]),
                                        body_vertices(scenario.vehicle, *zj[:3]))
     return out
 
 
 def pair_selection(scenario: Scenario, guides: dict[int, CarGuide], Zs: dict[int, np.ndarray],
                    config: OptConfig) -> Points:
-    """Pairs/points with a car-car block: every candidate (pair_margin None), or those the warm start puts
-    within pair_margin."""
+    """(i, j, 0) -> points with a car-car block: every candidate (pair_margin None), or those the warm start
+    puts within pair_margin."""
     cand = pair_candidates(guides, Zs, config.degree)
     if config.pair_margin is None:
-        return cand
+        return {(*k, 0): us for k, us in cand.items()}
     dist = pair_point_distances(scenario, Zs, cand, config.degree)
-    return {k: [u for u, dd in zip(us, dist[k], strict=True) if dd < config.pair_margin]
+    return {(*k, 0): [u for u, dd in zip(us, dist[k], strict=True) if dd < config.pair_margin]
             for k, us in cand.items()}
 
 
@@ -103,9 +106,11 @@ class JointInit:
 
 
 def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConfig,
-                static_points: dict[int, Points], pair_points: Points, init: JointInit) -> Problem:
+                static_points: dict[int, Points], pair_points: Points, init: JointInit,
+                warm: Solution | None = None) -> Problem:
     """Stage 6: every car, a shared Ts (one RL step) in Ts_bounds, static OBCA per car, car-car OBCA at
-    ``pair_points``; each car starts from its own warm start."""
+    ``pair_points``; each car starts from its own warm start. With ``warm`` (the previous round's solution)
+    every block it shares with this problem starts from its values and multipliers."""
     nlp = NLP("joint")
     Ts = nlp.var("Ts", 1, 1, config.Ts_bounds[0], config.Ts_bounds[1], init.Ts)
     h = Ts / config.elements_per_step
@@ -114,31 +119,64 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
         car = add_car(nlp, scenario, g, config, h, f"c{i}")
         Zsym[i] = car.Z
         add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,
-                        static_points[i], config.d_min, init.static.get(i))
+                        static_points[i], config.d_min + config.clearance_margin, init.static.get(i))
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
-                  config.d_min, init.pairs)
-    prob = nlp.build(config)
+                  config.d_min + config.clearance_margin, init.pairs)
+    prob = nlp.build(config, warm=warm is not None)
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])
         prob.set_initial(f"c{i}U", init.U[i])
+    if warm is not None:
+        prob.warm_start(warm)
     return prob
 
 
-def _worst_in_runs(t: np.ndarray, dist: np.ndarray, thr: float) -> list[float]:
-    """The time of the smallest distance in every run of samples below thr."""
-    bad = dist < thr
-    out = []
-    k = 0
-    while k < len(t):
-        if bad[k]:
-            e = k
-            while e + 1 < len(t) and bad[e + 1]:
-                e += 1
-            out.append(float(t[k + int(np.argmin(dist[k:e + 1]))]))
-            k = e + 1
-        else:
-            k += 1
-    return out
+def element_midpoints(elements, degree: int) -> list[float]:
+    """The midpoints between consecutive collocation columns of the given elements (element units)."""
+    tau = column_u(1, degree)
+    mids = (tau[:-1] + tau[1:]) / 2
+    return sorted({ukey(j + m) for j in elements for m in mids})
+
+
+def _violated(u: np.ndarray, dist: np.ndarray, thr: float, degree: int) -> list[float]:
+    """Points for the samples below thr: each such sample, and the midpoints between the columns of its
+    element and of the elements beside it. One point at the worst sample alone lets the next solve slide
+    the dip beside it, and the check would not come clean."""
+    bad = u[dist < thr]
+    if not len(bad):
+        return []
+    last = int(np.ceil(u[-1] - 1e-9))
+    elems = {e for q in bad for e in (int(np.floor(q)) - 1, int(np.floor(q)), int(np.floor(q)) + 1)
+             if 0 <= e < last}
+    return sorted({ukey(q) for q in bad} | set(element_midpoints(elems, degree)))
+
+
+def tight_points(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
+                 config: OptConfig, static_points: dict[int, Points], pair_points: Points, tag: int):
+    """Blocks between the columns where a warm start is already tight: (new static points per car, new
+    pair points)."""
+    d = config.degree
+    lim = config.d_min + config.tight_margin
+    new_static: dict[int, Points] = {}
+    for i in guides:
+        cand: Points = {}
+        for key, us in static_points[i].items():
+            dist = static_distances(scenario, Z[i], us, d)[key[0]]
+            elems = {min(int(np.floor(q)), n_elements(Z[i], d) - 1) for q, dd in zip(us, dist, strict=True)
+                     if dd < lim}
+            if elems:
+                cand[key[0]] = element_midpoints(elems, d)
+        add = new_points(static_points[i], cand, tag)
+        if add:
+            new_static[i] = add
+    cand_p: Points = {}
+    dist = pair_point_distances(scenario, Z, pair_points, d)
+    for key, us in pair_points.items():
+        ext = pair_extent(guides[key[0]], guides[key[1]], n_elements(Z[key[0]], d), n_elements(Z[key[1]], d))
+        elems = {min(int(np.floor(q)), ext - 1) for q, dd in zip(us, dist[key], strict=True) if dd < lim}
+        if elems:
+            cand_p[(key[0], key[1])] = element_midpoints(elems, d)
+    return new_static, new_points(pair_points, cand_p, tag)
 
 
 @dataclass
@@ -157,11 +195,11 @@ class Check:
 
 def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
                 U: dict[int, np.ndarray], Ts: float, config: OptConfig, pair_points: Points,
-                static_points: dict[int, Points]) -> Check:
+                static_points: dict[int, Points], tag: int = 1) -> Check:
     """Sample every car's collocation polynomials ``dense_check_points`` times per element, and at least
     every dt / 2; wherever a
-    car-car or car-obstacle distance falls below d_min - 1e-3, the worst sample of that stretch becomes a
-    new block point, unless it has one already."""
+    car-car or car-obstacle distance falls below d_min - 1e-3, those samples and the midpoints of their
+    elements become new block points (tagged ``tag``), unless they have one already."""
     E, d = config.elements_per_step, config.degree
     h = Ts / E
     n = max(config.dense_check_points, int(np.ceil(h / (0.5 * config.dt))))  # finer than the output grid
@@ -171,7 +209,7 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         return body_vertices(scenario.vehicle, z[0], z[1], z[2])
 
     thr = config.d_min - VIOLATION_TOL
-    new_pairs: Points = {}
+    cand_pairs: Points = {}
     min_pair = np.inf
     for (i, j) in pair_candidates(guides, Z, d):
         ext = pair_extent(guides[i], guides[j], n_elements(Z[i], d), n_elements(Z[j], d))
@@ -180,21 +218,19 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         u = np.linspace(0.0, ext, ext * n + 1)
         dist = polygon_distance(bodies(i, u), bodies(j, u))
         min_pair = min(min_pair, float(dist.min()))
-        have = {ukey(q) for q in pair_points.get((i, j), [])}
-        add = [ukey(q) for q in _worst_in_runs(u, dist, thr) if ukey(q) not in have and q > 0]
-        if add:
-            new_pairs[(i, j)] = add
+        cand_pairs[(i, j)] = [ukey(q) for q in _violated(u, dist, thr, d) if q > 0]
     new_static: dict[int, Points] = {}
     min_static = np.inf
     for i in guides:
         N = n_elements(Z[i], d)
         u = np.linspace(0.0, N, max(N, 1) * n + 1)
         P = bodies(i, u)
+        cand: Points = {}
         for m, o in enumerate(scenario.obstacles):
             dist = polygon_distance(P, np.asarray(o, float)[None])
             min_static = min(min_static, float(dist.min()))
-            have = {ukey(q) for q in static_points[i].get(m, [])}
-            add = [ukey(q) for q in _worst_in_runs(u, dist, thr) if ukey(q) not in have]
-            if add:
-                new_static.setdefault(i, {})[m] = add
-    return Check(new_pairs, new_static, min_pair, min_static)
+            cand[m] = [ukey(q) for q in _violated(u, dist, thr, d)]
+        add = new_points(static_points[i], cand, tag)
+        if add:
+            new_static[i] = add
+    return Check(new_points(pair_points, cand_pairs, tag), new_static, min_pair, min_static)

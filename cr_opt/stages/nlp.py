@@ -34,7 +34,9 @@ class NLP:
         self._lbg: list[np.ndarray] = []
         self._ubg: list[np.ndarray] = []
         self.blocks: dict[str, tuple[int, tuple[int, int]]] = {}
+        self.gblocks: dict[str, tuple[int, int]] = {}  # constraint block name -> (start, size)
         self._n = 0
+        self._m = 0
         self.f = 0
 
     def var(self, name: str, rows: int, cols: int = 1, lb=-INF, ub=INF, init=0.0) -> ca.SX:
@@ -49,10 +51,16 @@ class NLP:
         self._x0.append(_full(init, (rows, cols)))
         return sym
 
-    def subject_to(self, expr, lb=0.0, ub=0.0) -> None:
+    def subject_to(self, expr, lb=0.0, ub=0.0, name: str | None = None) -> None:
+        """Constrain lb <= expr <= ub. A named block keeps its multipliers across rebuilt problems."""
         e = ca.vec(ca.SX(expr)) if not isinstance(expr, ca.SX) else ca.vec(expr)
         if e.numel() == 0:
             return
+        name = name or f"_g{len(self._g)}"
+        if name in self.gblocks:
+            raise KeyError(f"constraint block {name} defined twice")
+        self.gblocks[name] = (self._m, e.numel())
+        self._m += e.numel()
         self._g.append(e)
         self._lbg.append(_full(lb, (e.numel(), 1)))
         self._ubg.append(_full(ub, (e.numel(), 1)))
@@ -60,17 +68,25 @@ class NLP:
     def minimize(self, f) -> None:
         self.f = f
 
-    def build(self, config: OptConfig) -> Problem:
+    def build(self, config: OptConfig, warm: bool = False) -> Problem:
+        """Make the IPOPT solver. ``warm``: the problem will get a primal-dual warm start (IPOPT's
+        warm_start_init_point, with small bound pushes and a small initial barrier parameter)."""
         t0 = time.perf_counter()
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*self._g) if self._g else ca.SX(0, 1)
-        solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, config.ipopt_options())
+        opts = config.ipopt_options()
+        if warm:
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+                         "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                         "ipopt.mu_init": 1e-4})
+        solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
         def cat(parts: list[np.ndarray]) -> np.ndarray:
             return np.concatenate(parts) if parts else np.zeros(0)
 
         prob = Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
-                       cat(self._lbg), cat(self._ubg))
+                       cat(self._lbg), cat(self._ubg), dict(self.gblocks))
+        prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
         prob.build_seconds = time.perf_counter() - t0
         return prob
 
@@ -88,6 +104,8 @@ class Solution:
     max_violation: float = 0.0
     build_seconds: float = 0.0
     size: tuple[int, int] = (0, 0)
+    lam_x: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by variable block
+    lam_g: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by constraint block
 
 
 @dataclass
@@ -100,7 +118,10 @@ class Problem:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
+    gblocks: dict[str, tuple[int, int]] = field(default_factory=dict)
     build_seconds: float = 0.0  # nlpsol creation (the symbolic derivatives), not counting the modelling
+    lam_x0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
 
     @property
     def size(self) -> tuple[int, int]:
@@ -114,13 +135,31 @@ class Problem:
         lo, hi = self.lbx[start:start + n], self.ubx[start:start + n]
         self.x0[start:start + n] = np.clip(v, lo, hi)  # a guess outside the bounds only costs iterations
 
+    def warm_start(self, sol: Solution, primal: bool = True) -> int:
+        """Copy the values and multipliers of every block of ``sol`` with the same name and size; returns
+        how many constraint blocks matched."""
+        for name, (s, sh) in self.blocks.items():
+            n = sh[0] * sh[1]
+            if name in sol.values and sol.values[name].size == n:
+                if primal:
+                    self.set_initial(name, sol.values[name])
+                if name in sol.lam_x:
+                    self.lam_x0[s:s + n] = sol.lam_x[name].reshape(-1, order="F")
+        hits = 0
+        for name, (s, n) in self.gblocks.items():
+            if name in sol.lam_g and sol.lam_g[name].size == n:
+                self.lam_g0[s:s + n] = sol.lam_g[name]
+                hits += 1
+        return hits
+
     def unpack(self, x: np.ndarray) -> dict[str, np.ndarray]:
         return {k: x[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
 
     def solve(self) -> Solution:
         t0 = time.perf_counter()
         try:
-            r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+            r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
+                            lam_x0=self.lam_x0, lam_g0=self.lam_g0)
             stats = self.solver.stats()
             status = str(stats.get("return_status", "unknown"))
             success = bool(stats.get("success", False))
@@ -129,9 +168,13 @@ class Problem:
             f = float(r["f"])
             g = np.asarray(r["g"]).ravel()
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
+            lx, lg = np.asarray(r["lam_x"]).ravel(), np.asarray(r["lam_g"]).ravel()
         except RuntimeError as e:  # an evaluation error inside IPOPT: report, do not raise
             status, success, iters, x = f"error: {e}"[:200], False, 0, self.x0.copy()
+            lx, lg = np.zeros(len(self.x0)), np.zeros(len(self.lbg))
             f, viol = float("nan"), float("inf")
         secs = time.perf_counter() - t0
+        lam_x = {k: lx[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
+        lam_g = {k: lg[s:s + n] for k, (s, n) in self.gblocks.items()}
         return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol,
-                        self.build_seconds, self.size)
+                        self.build_seconds, self.size, lam_x, lam_g)

@@ -95,7 +95,10 @@ def obstacle_hreps(scenario: Scenario) -> list[tuple[np.ndarray, np.ndarray]]:
 # ---------------------------------------------------------------------------------------------------------
 # points: where a block sits, as element coordinates u = t / h (columns of Z, or between them)
 # ---------------------------------------------------------------------------------------------------------
-Points = dict  # key (obstacle index, or car pair) -> sorted list of u
+# A block key is (obstacle, tag) for static blocks and (i, j, tag) for a car pair; the tag is the round
+# that added the points, so later rounds add blocks instead of resizing old ones and a rebuilt problem can
+# take the previous solution's values and multipliers block by block.
+Points = dict  # block key -> sorted list of u
 
 
 def ukey(u: float) -> float:
@@ -109,6 +112,28 @@ def merge_points(a: Points, b: Points) -> Points:
     return out
 
 
+def points_of(points: Points, target) -> set[float]:
+    """Every u that already has a block for obstacle m (target int) or pair (i, j) (target tuple)."""
+    n = 1 if isinstance(target, int) else 2
+    t = (target,) if n == 1 else tuple(target)
+    return {ukey(u) for k, us in points.items() if tuple(k[:n]) == t for u in us}
+
+
+def new_points(points: Points, candidates: Points, tag: int) -> Points:
+    """The candidates (keyed by obstacle or pair) without a block yet, keyed with ``tag``."""
+    out = {}
+    for target, us in candidates.items():
+        have = points_of(points, target)
+        add = sorted({ukey(u) for u in us} - have)
+        if add:
+            out[(target, tag) if isinstance(target, int) else (*target, tag)] = add
+    return out
+
+
+def block_name(key) -> str:
+    return "_".join(str(k) for k in key)
+
+
 def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int) -> np.ndarray:
     """Exact distance of the body at element coordinates us to each obstacle: (M, len(us))."""
     z = np.asarray(states_at(ca.DM(Z), us, degree))
@@ -117,20 +142,21 @@ def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int) -> np.n
         len(scenario.obstacles), len(us))
 
 
-def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: float | None) -> Points:
-    """obstacle index -> the columns whose warm-start distance is within ``margin`` (None: every column)."""
+def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: float | None,
+                     tag: int = 0) -> Points:
+    """(obstacle, tag) -> the columns whose warm-start distance is within ``margin`` (None: every column)."""
     N = (Z.shape[1] - 1) // degree
     us = [ukey(u) for u in column_u(N, degree)]
     M = len(scenario.obstacles)
     if margin is None:
-        return {m: list(us) for m in range(M)}
+        return {(m, tag): list(us) for m in range(M)}
     D = static_distances(scenario, Z, us, degree)
-    return {m: [us[c] for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
+    return {(m, tag): [us[c] for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
 
 
 @dataclass
 class StaticDuals:
-    """Dual blocks of one car: per obstacle m, lambda (rows of A_m, n_m) and mu (4, n_m) at points[m]."""
+    """Dual blocks of one car: per block key (m, tag), lambda (rows of A_m, n) and mu (4, n) at its points."""
 
     points: Points
     lam: dict[int, np.ndarray] = field(default_factory=dict)
@@ -144,28 +170,29 @@ def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Point
     constrained."""
     G, g = body_hrep(scenario.vehicle)
     dists = []
-    for m, us in points.items():
+    for key, us in points.items():
         if not us:
             continue
-        A, b = obstacle_hreps(scenario)[m]
-        ok = init is not None and m in init.lam and list(init.points.get(m, [])) == list(us)
-        lam = nlp.var(f"{prefix}lam{m}", A.shape[0], len(us), 0.0, INF, init.lam[m] if ok else 0.05)
-        mu = nlp.var(f"{prefix}mu{m}", G.shape[0], len(us), 0.0, INF, init.mu[m] if ok else 0.05)
+        A, b = obstacle_hreps(scenario)[key[0]]
+        ok = init is not None and key in init.lam and list(init.points.get(key, [])) == list(us)
+        nm = f"{prefix}obs{block_name(key)}"
+        lam = nlp.var(f"{nm}lam", A.shape[0], len(us), 0.0, INF, init.lam[key] if ok else 0.05)
+        mu = nlp.var(f"{nm}mu", G.shape[0], len(us), 0.0, INF, init.mu[key] if ok else 0.05)
         dist, eq, nrm = static_block(A, b, G, g, at(us)[:3, :], lam, mu)
-        nlp.subject_to(eq)
-        nlp.subject_to(nrm, -INF, 1.0)
+        nlp.subject_to(eq, name=f"{nm}eq")
+        nlp.subject_to(nrm, -INF, 1.0, name=f"{nm}nrm")
         if d_min is None:
             dists.append(ca.vec(dist))
         else:
-            nlp.subject_to(dist, d_min, INF)
+            nlp.subject_to(dist, d_min, INF, name=f"{nm}dist")
     return dists
 
 
 def static_duals_from(sol: Solution, prefix: str, points: Points) -> StaticDuals:
-    out = StaticDuals({m: list(c) for m, c in points.items() if c})
-    for m in out.points:
-        out.lam[m] = sol.values[f"{prefix}lam{m}"]
-        out.mu[m] = sol.values[f"{prefix}mu{m}"]
+    out = StaticDuals({k: list(c) for k, c in points.items() if c})
+    for k in out.points:
+        out.lam[k] = sol.values[f"{prefix}obs{block_name(k)}lam"]
+        out.mu[k] = sol.values[f"{prefix}obs{block_name(k)}mu"]
     return out
 
 
@@ -181,7 +208,7 @@ def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, conf
 # ---------------------------------------------------------------------------------------------------------
 # car-car
 # ---------------------------------------------------------------------------------------------------------
-PairKey = tuple[int, int]  # (i, j), i < j
+PairKey = tuple[int, int, int]  # (i, j, tag), i < j
 
 
 @dataclass
@@ -198,31 +225,32 @@ def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: 
     numeric), held at its final state after its horizon."""
     G, g = body_hrep(scenario.vehicle)
     dists = []
-    for (i, j), us in points.items():
+    for pk, us in points.items():
         if not us:
             continue
-        key = f"p{i}_{j}"
-        ok = init is not None and (i, j) in init.lij and list(init.points.get((i, j), [])) == list(us)
-        lij = nlp.var(f"{key}lij", G.shape[0], len(us), 0.0, INF, init.lij[(i, j)] if ok else 0.05)
-        lji = nlp.var(f"{key}lji", G.shape[0], len(us), 0.0, INF, init.lji[(i, j)] if ok else 0.05)
-        s = nlp.var(f"{key}s", 2, len(us), -1.0, 1.0, init.s[(i, j)] if ok else 0.0)
+        i, j = pk[0], pk[1]
+        key = f"p{block_name(pk)}"
+        ok = init is not None and pk in init.lij and list(init.points.get(pk, [])) == list(us)
+        lij = nlp.var(f"{key}lij", G.shape[0], len(us), 0.0, INF, init.lij[pk] if ok else 0.05)
+        lji = nlp.var(f"{key}lji", G.shape[0], len(us), 0.0, INF, init.lji[pk] if ok else 0.05)
+        s = nlp.var(f"{key}s", 2, len(us), -1.0, 1.0, init.s[pk] if ok else 0.0)
         dist, eq, nrm = pair_block(G, g, pose_at(i, us)[:3, :], pose_at(j, us)[:3, :], lij, lji, s)
-        nlp.subject_to(eq)
-        nlp.subject_to(nrm, -INF, 1.0)
+        nlp.subject_to(eq, name=f"{key}eq")
+        nlp.subject_to(nrm, -INF, 1.0, name=f"{key}nrm")
         if d_min is None:
             dists.append(ca.vec(dist))
         else:
-            nlp.subject_to(dist, d_min, INF)
+            nlp.subject_to(dist, d_min, INF, name=f"{key}dist")
     return dists
 
 
 def pair_duals_from(sol: Solution, points: Points) -> PairDuals:
     out = PairDuals({k: list(c) for k, c in points.items() if c})
-    for (i, j) in out.points:
-        key = f"p{i}_{j}"
-        out.lij[(i, j)] = sol.values[f"{key}lij"]
-        out.lji[(i, j)] = sol.values[f"{key}lji"]
-        out.s[(i, j)] = sol.values[f"{key}s"]
+    for pk in out.points:
+        key = f"p{block_name(pk)}"
+        out.lij[pk] = sol.values[f"{key}lij"]
+        out.lji[pk] = sol.values[f"{key}lji"]
+        out.s[pk] = sol.values[f"{key}s"]
     return out
 
 

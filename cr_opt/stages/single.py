@@ -18,6 +18,11 @@ from cr_opt.stages.nlp import NLP, Problem
 from cr_opt.stages.obca import StaticDuals, add_static_obca
 
 
+def prefix(guide: CarGuide) -> str:
+    """Block-name prefix of a car, the same in every stage, so that blocks carry over between them."""
+    return f"c{guide.id}"
+
+
 def bezier_states(scenario: Scenario, guide: CarGuide, config: OptConfig, t: np.ndarray | None = None,
                   Ts: float | None = None) -> np.ndarray:
     """Stage 1: the Bezier guess (5, len(t)), at the collocation points when t is None."""
@@ -45,10 +50,10 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
     """Stage 2: the single-car strategy-guided OCP with Ts = Ts_bar, warm-started at (Z0, U0)."""
     nlp = NLP(f"guided_{guide.id}")
     h = config.Ts_bar / config.elements_per_step
-    add_car(nlp, scenario, guide, config, h, "")
+    car = add_car(nlp, scenario, guide, config, h, prefix(guide))
     prob = nlp.build(config)
-    prob.set_initial("Z", Z0)
-    prob.set_initial("U", guess_inputs(Z0, config, h) if U0 is None else U0)
+    prob.set_initial(car.zname, Z0)
+    prob.set_initial(car.uname, guess_inputs(Z0, config, h) if U0 is None else U0)
     return prob
 
 
@@ -58,10 +63,10 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
     trajectory and the H-OBCA duals."""
     nlp = NLP(f"obca_{guide.id}")
     h = config.Ts_bar / config.elements_per_step
-    car = add_car(nlp, scenario, guide, config, h, "")
-    add_static_obca(nlp, "", lambda us: states_at(car.Z, us, config.degree), scenario, points, config.d_min,
-                    duals)
+    car = add_car(nlp, scenario, guide, config, h, prefix(guide))
+    add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points,
+                    config.d_min + config.clearance_margin, duals)
     prob = nlp.build(config)
-    prob.set_initial("Z", Z0)
-    prob.set_initial("U", U0)
+    prob.set_initial(car.zname, Z0)
+    prob.set_initial(car.uname, U0)
     return prob
