@@ -2,7 +2,7 @@
 
     cr-opt solve strategies.json -o outdir/ [--config conf/opt/default.yaml] [--set key=value ...]
                  [--dt S] [--d-min M] [--linear-solver mumps|spral] [--cost paper|authors] [--max-iter N]
-    cr-opt verify outdir/trajectories.json [--json] [--write]
+    cr-opt verify outdir/trajectories.json [--json] [--write] [--d-min M] [--hold-period S|sample]
     cr-opt plot outdir/trajectories.json [-o outdir/]
 
 Exit codes: 0 solved and verified; 1 the solve failed or the verification failed (everything that exists
@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--d-min", dest="d_min", type=float, help="default: the file's config, else 0.05")
     v.add_argument("--json", action="store_true", help="print the whole report as JSON")
     v.add_argument("--write", action="store_true", help="store the new report in the file (atomically)")
+    v.add_argument("--hold-period", dest="hold_period", default=None, metavar="S|sample",
+                   help="inputs held constant per S seconds, or 'sample' (per sample); default: the file's "
+                   "input_hold")
 
     g = sub.add_parser("plot", help="(re)draw the figures and the GIF of a trajectories file")
     g.add_argument("trajectories", help="a cr-trajectories/1 file")
@@ -417,14 +420,24 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     tr = _load(args.trajectories)
     d_min = args.d_min if args.d_min is not None else float((tr.config or {}).get("d_min", 0.05))
-    rep = run_verification(tr.scenario, tr.vehicles, d_min, tr.Ts, tr.input_hold.get("period"))
+    hold = tr.input_hold.get("period")
+    if args.hold_period is not None:
+        if args.hold_period == "sample":
+            hold = None
+        else:
+            try:
+                hold = float(args.hold_period)
+                if not hold > 0:
+                    raise ValueError
+            except ValueError:
+                raise UsageError(f"--hold-period {args.hold_period!r}: expected seconds > 0 or 'sample'") from None
+    rep = run_verification(tr.scenario, tr.vehicles, d_min, tr.Ts, hold)
     if rep is None:
         print(f"{args.trajectories}: status {tr.status}, no trajectories to verify")
         return EXIT_FAIL
     if args.json:
         print(json.dumps(rep, indent=1))
     else:
-        hold = tr.input_hold.get("period")
         print(f"{args.trajectories}: {tr.scenario.name}, status {tr.status}, Ts "
               f"{'n/a' if tr.Ts is None else f'{tr.Ts:.4f} s'}, dt {tr.dt} s, inputs held "
               f"{'per sample' if hold is None else f'per {hold:.4f} s'}")

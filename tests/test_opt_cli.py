@@ -260,6 +260,11 @@ def test_verify_and_plot_commands(monkeypatch, strategies_file, tmp_path, capsys
     assert "verification PASSED" in text and "inputs held per 0.2500 s" in text
     assert main(["verify", str(f), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["passed"] is True
+    assert main(["verify", str(f), "--hold-period", "sample"]) == 0  # the drives switch on the sample grid
+    assert "inputs held per sample" in capsys.readouterr().out
+    assert main(["verify", str(f), "--hold-period", "0.3", "--json"]) == 1  # the wrong hold: drift
+    assert json.loads(capsys.readouterr().out)["drift_ok"] is False
+    _one_line_error(capsys, main(["verify", str(f), "--hold-period", "-1"]), "--hold-period")
     # plant a collision in the file: verify fails (exit 1), --write stores the failing report
     d = json.loads(f.read_text())
     d["vehicles"][0]["y"] = [y + 2.3 for y in d["vehicles"][0]["y"]]
