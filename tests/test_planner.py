@@ -4,6 +4,7 @@ answers, budgets, the options, the file it writes and the strip it draws."""
 import copy
 import itertools
 import json
+import time
 
 import numpy as np
 import pytest
@@ -235,6 +236,20 @@ def test_out_of_budget_returns_best_plan_not_proven(tmp_path, capsys):
     assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "10", "-q"]) == 1
     assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "200", "-q"]) == 0
     assert "feasible" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_prioritized_fallback_gives_a_valid_plan(n):
+    # so few nodes that neither A* pass finds a plan: the prioritised fallback's plan comes back
+    r = plan(f"parking_{n}v", node_budget=10, **PLAIN)
+    assert r.status == "feasible" and r.makespan >= 7
+    assert check_strategies(r.strategies).ok
+    js = JointSearch(load_scenario(f"parking_{n}v"), **DEFAULTS)
+    from cr_torchrl.planner.prioritized import prioritized
+
+    got = prioritized(js, deadline=time.monotonic() + 30)
+    if got is not None:  # incomplete: it may fail (it does on parking_4v with the default options)
+        assert got[1] // STEP_COST >= {3: 9, 4: 10}[n]
 
 
 def test_start_breaking_the_clearance_is_reported():

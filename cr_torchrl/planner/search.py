@@ -19,8 +19,9 @@ or out of a slot stands only 0.23 m from the parked cars beside it.
 Cost of a step: ``STEP_COST + (number of cars that moved)``, so that the makespan dominates and the total
 moves break ties. The heuristic is ``STEP_COST * max_i d_i + sum_i d_i`` with ``d_i`` the BFS distance of
 car ``i`` alone to its arrival: admissible and consistent, so the first goal popped is optimal. A quick
-weighted-A* pass first gives an incumbent (used for pruning, and returned, marked not proven optimal, if
-the optimal search runs out of budget).
+weighted-A* pass first gives an incumbent (or, where it finds none within its share of the budget,
+prioritised planning, :mod:`cr_torchrl.planner.prioritized`); the incumbent prunes the A* and is returned,
+marked not proven optimal, if the optimal search runs out of budget.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from cr_opt.scenario import Pose2, Scenario, load_scenario
 from cr_opt.strategies import Strategies
 from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
 from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, clearance_tables, pose_table
+from cr_torchrl.planner.prioritized import prioritized
 
 STEP_COST = 1 << 20  # > any number of moves in a plan, so the makespan is compared first
 MAX_STORED = 5_000_000  # stored search nodes (~0.5 GB with the open list and the table): a memory budget
@@ -461,19 +463,23 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
     if g_out.exhausted:  # the whole reachable joint space was searched without reaching the goal
         return result("no_solution", expanded=g_out.expanded, generated=g_out.generated,
                       reason="no joint plan exists: every reachable joint state was searched")
+    incumbent = (g_out.path, g_out.cost) if g_out.path is not None else None
+    if incumbent is None:  # 1b. prioritised planning: incomplete, but cheap where the joint space is huge
+        incumbent = prioritized(js, deadline=min(deadline, time.monotonic() + greedy_share * time_budget_s))
     # 2. A*, pruned by the incumbent
     a_out = _astar(js, weight=1.0, deadline=deadline, node_budget=node_budget - g_out.expanded,
-                   bound=g_out.cost, batch=batch, first_goal=False, progress=progress, od=od)
+                   bound=incumbent[1] if incumbent else None, batch=batch, first_goal=False, progress=progress,
+                   od=od)
     expanded, generated = g_out.expanded + a_out.expanded, g_out.generated + a_out.generated
     if a_out.path is not None:
         return result("optimal", a_out.path, a_out.cost, expanded, generated)
     if a_out.exhausted:
-        if g_out.path is not None:  # nothing cheaper than the incumbent exists
-            return result("optimal", g_out.path, g_out.cost, expanded, generated)
+        if incumbent is not None:  # nothing cheaper than the incumbent exists
+            return result("optimal", *incumbent, expanded, generated)
         return result("no_solution", expanded=expanded, generated=generated,
                       reason="no joint plan exists: every reachable joint state was searched")
-    if g_out.path is not None:
-        return result("feasible", g_out.path, g_out.cost, expanded, generated,
+    if incumbent is not None:
+        return result("feasible", *incumbent, expanded, generated,
                       reason="budget ran out before optimality was proven")
     return result("budget", expanded=expanded, generated=generated,
                   reason=f"no plan found within the budget ({time_budget_s:g} s, {node_budget} nodes); "
