@@ -9,6 +9,7 @@ import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -315,6 +316,24 @@ def test_end_to_end_fixture_solves_and_verifies(name, figures, tmp_path, capsys)
     assert tr.solved and v["passed"], v["problems"]
     assert v["min_clearance_static"] >= 0.05 - 1e-3 and v["max_drift"] < 0.1
     assert (out / "snapshots.png").exists() is figures
+    # the verifier catches faults planted in a real solution: a dynamics violation and a collision
+    from cr_opt.verify import verify
+
+    period = tr.input_hold["period"]
+    base = dict(tr.vehicles)
+    car0 = base[0]
+    faked = {**base, 0: dataclasses.replace(car0, a=car0.a + 0.2)}  # inputs that do not drive these states
+    rep = verify(tr.scenario, faked, d_min=0.05, Ts=tr.Ts, hold_period=period)
+    assert not rep["passed"] and not rep["drift_ok"] and rep["max_drift"] > 0.1
+    obst = np.asarray(tr.scenario.obstacles[0])
+    k = len(car0.t) // 2  # move car 0 onto the centre of obstacle 0 for its second half
+    cx, cy = obst.mean(axis=0)
+    x, y = car0.x.copy(), car0.y.copy()
+    x[k:], y[k:] = cx, cy
+    rep = verify(tr.scenario, {**base, 0: dataclasses.replace(car0, x=x, y=y)}, d_min=0.05, Ts=tr.Ts,
+                 hold_period=period)
+    assert not rep["passed"] and rep["min_clearance_static"] < 0
+    assert rep["details"]["worst_static"]["vehicle"] == 0 and rep["details"]["worst_static"]["obstacle"] == 0
 
 
 def test_the_io_side_never_imports_torch():
