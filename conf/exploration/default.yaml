@@ -1,0 +1,4 @@
+eps_start: 1.0
+eps_end: 0.05
+decay_frac: null
+decay_frames: 100000

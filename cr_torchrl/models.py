@@ -1,0 +1,111 @@
+"""The shared-parameter Q-network: one CNN applied to every car's own observation.
+
+Parameter sharing with decentralised inputs (the paper's setup) is a single CNN over the trailing
+``[3, H, W]`` image dims, so the same module works on env data ``[N, n_cars, 3, H, W]`` and on per-car
+replay samples ``[B, 3, H, W]``. (TorchRL's ``MultiAgentConvNet(share_params=True, centralized=False)``
+computes the same function but insists on the agent dim, which per-car replay samples do not have.)
+
+Two shapes are configured through ``conf/model``:
+
+* ``small``: a 2 x 2 / stride-2 convolution that embeds each grid cell (at 2 px per cell it sees exactly one
+  cell), one 3 x 3 convolution, then an MLP head. About 10k car-samples/s of training on one CPU thread.
+* ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
+  strides, Linear 512), the paper's network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import EGreedyModule, QValueModule
+
+from cr_torchrl.grid.rules import N_ACTIONS
+
+GROUP = "agents"
+
+
+class SharedCNN(nn.Module):
+    """uint8 images ``[..., 3, H, W]`` -> action values ``[..., n_actions]``."""
+
+    def __init__(self, in_shape: Sequence[int], channels: Sequence[int] = (8, 16), kernels: Sequence[int] = (2, 3),
+                 strides: Sequence[int] = (2, 1), paddings: Sequence[int] | None = None,
+                 hidden: Sequence[int] = (128,), n_actions: int = N_ACTIONS, dueling: bool = False):
+        super().__init__()
+        if not (len(channels) == len(kernels) == len(strides)):
+            raise ValueError(f"model: channels {list(channels)}, kernels {list(kernels)} and strides "
+                             f"{list(strides)} must have the same length")
+        paddings = list(paddings) if paddings is not None else [0] * len(channels)
+        if len(paddings) != len(channels):
+            raise ValueError(f"model: paddings {paddings} must have one entry per conv layer")
+        layers: list[nn.Module] = []
+        c_in = in_shape[0]
+        for c, k, s, p in zip(channels, kernels, strides, paddings):
+            layers += [nn.Conv2d(c_in, c, k, s, padding=p), nn.ReLU()]
+            c_in = c
+        layers.append(nn.Flatten())
+        self.features = nn.Sequential(*layers)
+        with torch.no_grad():
+            n_feat = self.features(torch.zeros(1, *in_shape)).shape[-1]
+        head: list[nn.Module] = []
+        d = n_feat
+        for h in hidden:
+            head += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        self.dueling = dueling
+        self.head = nn.Sequential(*head)
+        self.out = nn.Linear(d, n_actions)
+        self.value = nn.Linear(d, 1) if dueling else None
+        self.in_shape = tuple(in_shape)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        lead = obs.shape[:-3]
+        x = obs.reshape(-1, *obs.shape[-3:]).float().div_(255.0)
+        h = self.head(self.features(x))
+        q = self.out(h)
+        if self.value is not None:
+            q = self.value(h) + q - q.mean(-1, keepdim=True)
+        return q.reshape(*lead, q.shape[-1])
+
+
+def build_qnet(model_cfg, obs_shape: Sequence[int]) -> SharedCNN:
+    return SharedCNN(obs_shape, channels=list(model_cfg.channels), kernels=list(model_cfg.kernels),
+                     strides=list(model_cfg.strides),
+                     paddings=list(model_cfg.paddings) if model_cfg.get("paddings") is not None else None,
+                     hidden=list(model_cfg.hidden), dueling=bool(model_cfg.get("dueling", False)))
+
+
+def q_policy(net: nn.Module, action_spec) -> TensorDictSequential:
+    """The greedy Q-value actor over the agent group: observation -> action_value -> action."""
+    value = TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action_value")])
+    qv = QValueModule(action_space=None, spec=action_spec,
+                      action_value_key=(GROUP, "action_value"),
+                      out_keys=[(GROUP, "action"), (GROUP, "action_value"), (GROUP, "chosen_action_value")])
+    return TensorDictSequential(value, qv)
+
+
+def egreedy(action_spec, eps: float) -> EGreedyModule:
+    return EGreedyModule(spec=action_spec, eps_init=float(eps), eps_end=0.0, annealing_num_steps=1,
+                         action_key=(GROUP, "action"))
+
+
+def save_policy_file(path, net: SharedCNN, model_cfg: dict, meta: dict) -> None:
+    """A small self-contained policy file: weights + the architecture, no training config needed."""
+    from cr_torchrl.checkpoint import atomic_torch_save
+
+    atomic_torch_save({"kind": "cr-policy/1", "model": dict(model_cfg), "in_shape": list(net.in_shape),
+                       "state_dict": net.state_dict(), "meta": meta}, path)
+
+
+def load_policy_file(path) -> tuple[SharedCNN, dict]:
+    data = torch.load(path, map_location="cpu", weights_only=False)
+    if data.get("kind") != "cr-policy/1":
+        raise ValueError(f"{path}: not a cr-policy/1 file (kind={data.get('kind')!r})")
+    m = data["model"]
+    net = SharedCNN(data["in_shape"], channels=m["channels"], kernels=m["kernels"], strides=m["strides"],
+                    paddings=m.get("paddings"), hidden=m["hidden"], dueling=bool(m.get("dueling", False)))
+    net.load_state_dict(data["state_dict"])
+    net.eval()
+    return net, data

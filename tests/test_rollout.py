@@ -1,0 +1,105 @@
+"""cr-rollout and the strategies file: greedy rollout mechanics, cr-strategies/1 round trip and validation
+errors, the incomplete case (file written with complete: false, non-zero exit)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cr_opt.strategies import StrategiesError, load_strategies, validate_strategies_dict, write_strategies
+from cr_torchrl.envs.options import EnvOptions
+from cr_torchrl.grid.rules import B, F, FL, FR
+from cr_torchrl.models import SharedCNN, save_policy_file
+from cr_torchrl.rollout import greedy_rollout, main, to_strategies
+
+PATH_1V = [B, B, FR, FR, F, FR, FL, F]  # car 0 of parking_1v: back out into the lower slot, then drive right
+
+
+class Scripted(torch.nn.Module):
+    """A stand-in Q-network that prefers a fixed action sequence (one action per call)."""
+
+    def __init__(self, actions):
+        super().__init__()
+        self.actions, self.t = list(actions), 0
+
+    def forward(self, obs):
+        q = torch.zeros(*obs.shape[:-3], 7)
+        q[..., self.actions[min(self.t, len(self.actions) - 1)]] = 1.0
+        self.t += 1
+        return q
+
+
+def test_greedy_rollout_scripted_path():
+    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), frames=True)
+    assert res.complete and res.success and res.collisions == 0
+    assert res.makespan == len(PATH_1V) == res.steps
+    assert res.states[0][0].front == (6, 8) and res.states[0][-1].front == (12, 6)
+    assert len(res.frames) == res.steps + 1
+
+
+def test_strategies_round_trip(tmp_path):
+    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2))
+    st = to_strategies(res, {"kind": "dqn", "checkpoint": "x.pt", "seed": 0, "commit": None})
+    path = write_strategies(tmp_path / "s.json", st)
+    back = load_strategies(path)
+    assert back.complete and back.makespan == len(PATH_1V)
+    assert back.states == st.states and back.scenario.to_dict() == st.scenario.to_dict()
+    data = json.loads(path.read_text())
+    assert data["format"] == "cr-strategies/1" and data["complete"] is True and data["source"]["kind"] == "dqn"
+    assert data["scenario"]["name"] == "parking_1v" and "collisions" in data
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.update(format="cr-strategies/0"), "format"),
+    (lambda d: d["vehicles"][0]["states"].__setitem__(3, {"front": [12, 6], "back": [11, 6]}), "states[3]"),
+    (lambda d: d["vehicles"][0]["states"].pop(), "states[-1]"),
+    (lambda d: d["vehicles"][0].update(id=7), "vehicles"),
+    (lambda d: d.update(complete=False), "complete"),
+    (lambda d: d["source"].update(kind="oracle"), "source.kind"),
+])
+def test_strategies_validation_errors(tmp_path, mutate, field):
+    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2))
+    d = to_strategies(res, {"kind": "dqn"}).to_dict()
+    mutate(d)
+    with pytest.raises(StrategiesError, match=field.replace("[", r"\[").replace("]", r"\]")):
+        validate_strategies_dict(d, source="t.json")
+
+
+def _untrained_policy(path, scenario="parking_2v"):
+    from cr_opt.scenario import load_scenario
+
+    torch.manual_seed(0)
+    net = SharedCNN((3, 28, 28), channels=[8, 16], kernels=[2, 3], strides=[2, 2], paddings=[0, 1], hidden=[32])
+    model = {"name": "small", "channels": [8, 16], "kernels": [2, 3], "strides": [2, 2], "paddings": [0, 1],
+             "hidden": [32], "dueling": False}
+    meta = {"scenario": load_scenario(scenario).to_dict(), "seed": 0,
+            "env_options": {"rewards": {"collision": -1000.0, "stop": -10.0, "distance": -1.0, "time": -1.0,
+                                        "goal": 10000.0, "metric": "frobenius", "scale": 1.0},
+                            "max_steps": 60, "arrival": None, "pixels_per_cell": 2}}
+    save_policy_file(path, net, model, meta)
+    return path
+
+
+def test_cli_incomplete_writes_file_and_exits_nonzero(tmp_path, capsys):
+    pol = _untrained_policy(tmp_path / "policy.pt")
+    out = tmp_path / "strategies.json"
+    rc = main([str(pol), "-o", str(out)])
+    assert rc != 0
+    assert "INCOMPLETE" in capsys.readouterr().err
+    data = json.loads(out.read_text())
+    assert data["complete"] is False and data["source"]["kind"] == "dqn"
+    assert load_strategies(out).complete is False
+    assert out.with_suffix(".png").exists()
+
+
+def test_cli_from_run_dir_and_other_scenario(tmp_path):
+    _untrained_policy(tmp_path / "policy.pt")
+    out = tmp_path / "s1.json"
+    rc = main([str(tmp_path), "--scenario", "parking_1v", "-o", str(out), "--max-steps", "20"])
+    st = load_strategies(out)
+    assert st.scenario.name == "parking_1v" and rc == (0 if st.complete else 2)
+    assert st.source["checkpoint"].endswith("policy.pt") and st.source["seed"] == 0
+    assert np.all([len(s) <= 21 for s in st.states.values()])
