@@ -2,8 +2,9 @@
 
     python scripts/bench_plan.py [--budget 60] [--repeat 1] [--batches 1,64,256]
 
-Rows: every parking scenario under the cr-plan defaults (no handover, 0.3 m body clearance to cars and
-obstacles), with the obstacle clearance off (cars only), and under the plain grid rules. Then the batch size
+Rows: every parking scenario under the cr-plan defaults (no handover, 0.3 m between car bodies, 0.05 m to
+the obstacles), "strict" (0.3 m to the obstacles too: a much harder proof), with the obstacle clearance off
+(cars only), and under the plain grid rules. Then the batch size
 of the expansion (nodes whose joint actions go through one core.step call) on parking_4v, and
 the full joint expansion against operator decomposition. Timings are the
 best of --repeat runs; the machine may be shared.
@@ -18,9 +19,10 @@ import time
 from cr_torchrl.planner import check_strategies, plan
 
 VARIANTS = (
-    ("default", {"no_handover": True, "body_clearance": 0.3}),
+    ("default", {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05}),
+    ("strict", {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3}),
     ("cars-only", {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.0}),
-    ("plain", {"no_handover": False, "body_clearance": 0.0}),
+    ("plain", {"no_handover": False, "body_clearance": 0.0, "obstacle_clearance": 0.0}),
 )
 
 
@@ -64,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in (int(c) for c in args.cars.split(",")):
         if n < 3:
             continue
-        for label, opts in VARIANTS[::2]:
+        for label, opts in VARIANTS[:2]:
             for expansion in ("joint", "od"):
                 wall, r = run(f"parking_{n}v", args.repeat, time_budget_s=args.budget, expansion=expansion, **opts)
                 ok &= r.optimal
@@ -75,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         print()
         print("batch size of the expansion (nodes per core.step call), parking_4v:")
         print(f"{'options':<10} {'batch':>5} {'wall s':>7} {'expanded':>9}")
-        for label, opts in VARIANTS[::2]:
+        for label, opts in VARIANTS[:2]:
             for b in (int(x) for x in args.batches.split(",")):
                 wall, r = run("parking_4v", args.repeat, time_budget_s=args.budget, batch=b, **opts)
                 print(f"{label:<10} {b:>5} {wall:>7.2f} {r.expanded:>9}")

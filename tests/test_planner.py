@@ -16,8 +16,9 @@ from cr_torchrl.planner import check_strategies, plan
 from cr_torchrl.planner.cli import main
 from cr_torchrl.planner.search import STEP_COST, JointSearch, handover
 
-PLAIN = {"no_handover": False, "body_clearance": 0.0}
-DEFAULTS = {"no_handover": True, "body_clearance": 0.3}
+PLAIN = {"no_handover": False, "body_clearance": 0.0, "obstacle_clearance": 0.0}
+DEFAULTS = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05}
+STRICT = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3}  # a harder search
 
 
 def scenario(rows, cars):
@@ -62,12 +63,12 @@ def test_parking_plans_are_optimal_and_replay_valid(parking_plans, n, label):
 def test_parking_4v_makespans(parking_plans):
     # the plain grid rules: the paper's 7 steps (car 0 needs 7 moves alone, so 7 is also a lower bound)
     assert parking_plans[4, "plain"].makespan == 7
-    # no handover and 0.3 m between car bodies cost nothing ...
-    r = plan("parking_4v", no_handover=True, body_clearance=0.3, obstacle_clearance=0.0)
-    assert r.optimal and r.makespan == 7
-    assert check_strategies(r.strategies, no_handover=True, body_clearance=0.3, obstacle_clearance=0.0).ok
+    # the defaults (no handover, 0.3 m between car bodies, 0.05 m to the obstacles) cost nothing ...
+    assert parking_plans[4, "default"].makespan == 7
     # ... but 0.3 m to the obstacles too does: every diagonal slot entry is only 0.23 m from the parked cars
-    assert parking_plans[4, "default"].makespan == 10
+    r = plan("parking_4v", **STRICT)
+    assert r.optimal and r.makespan == 10
+    assert check_strategies(r.strategies, **STRICT).ok
 
 
 def test_plain_plan_breaks_the_options_it_was_not_asked_for(parking_plans):
@@ -140,7 +141,7 @@ def test_optimal_cost_matches_brute_force_on_a_small_scenario():
     assert check_strategies(r.strategies).ok
     # no handover costs this one a step
     assert brute_force(sc, no_handover_filter) == (8, 10)
-    r = plan(sc, no_handover=True, body_clearance=0.0)
+    r = plan(sc, no_handover=True, body_clearance=0.0, obstacle_clearance=0.0)
     assert r.optimal and (r.makespan, r.total_moves) == (8, 10)
     assert check_strategies(r.strategies, no_handover=True).ok
 
@@ -227,14 +228,15 @@ def test_cli_no_solution_exit_code(tmp_path, capsys):
 
 def test_out_of_budget_returns_best_plan_not_proven(tmp_path, capsys):
     # the quick weighted-A* pass finds a plan within 20% of the nodes; the proof needs ~1800 nodes
-    r = plan("parking_4v", node_budget=200, **DEFAULTS)
+    r = plan("parking_4v", node_budget=200, **STRICT)
     assert r.status == "feasible" and r.found and not r.optimal
     assert r.strategies.source["optimal"] is False and r.strategies.source["status"] == "feasible"
-    assert r.makespan >= 10 and check_strategies(r.strategies, **DEFAULTS).ok
-    r = plan("parking_4v", node_budget=10, **DEFAULTS)
+    assert r.makespan >= 10 and check_strategies(r.strategies, **STRICT).ok
+    r = plan("parking_4v", node_budget=10, **STRICT)
     assert r.status == "budget" and not r.found and "not proven impossible" in r.reason
-    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "10", "-q"]) == 1
-    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "200", "-q"]) == 0
+    strict = ["--obstacle-clearance", "0.3"]
+    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "10", "-q", *strict]) == 1
+    assert main(["--scenario", "parking_4v", "-o", str(tmp_path / "s.json"), "--nodes", "200", "-q", *strict]) == 0
     assert "feasible" in capsys.readouterr().out
 
 
@@ -244,7 +246,7 @@ def test_prioritized_fallback_gives_a_valid_plan(n):
     r = plan(f"parking_{n}v", node_budget=10, **PLAIN)
     assert r.status == "feasible" and r.makespan >= 7
     assert check_strategies(r.strategies).ok
-    js = JointSearch(load_scenario(f"parking_{n}v"), **DEFAULTS)
+    js = JointSearch(load_scenario(f"parking_{n}v"), **STRICT)
     from cr_torchrl.planner.prioritized import prioritized
 
     got = prioritized(js, deadline=time.monotonic() + 30)
@@ -300,7 +302,7 @@ def test_cli_writes_strategies_and_strip(tmp_path, capsys):
     assert main(["--scenario", "parking_2v", "-o", str(out)]) == 0
     s = load_strategies(out)
     assert s.source["kind"] == "planner" and s.source["optimal"] is True
-    assert s.source["options"] == {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3,
+    assert s.source["options"] == {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05,
                                    "time_budget_s": 60.0, "node_budget": 2_000_000}
     png = tmp_path / "s.png"
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,8 +20,8 @@ from pathlib import Path
 from cr_opt.scenario import ScenarioError, load_scenario
 from cr_opt.strategies import StrategiesError, load_strategies, write_strategies
 
-PLAN_DEFAULTS = {"no_handover": True, "body_clearance": 0.3}
-CHECK_DEFAULTS = {"no_handover": False, "body_clearance": 0.0}
+PLAN_DEFAULTS = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05}
+CHECK_DEFAULTS = {"no_handover": False, "body_clearance": 0.0, "obstacle_clearance": None}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,10 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--allow-handover", dest="no_handover", action="store_const", const=False,
                    help="allow it (the plain grid rules; default when checking)")
     p.add_argument("--body-clearance", type=float, metavar="M", default=None,
-                   help="car bodies at their nominal poses keep this distance (m) from each other and from the "
-                        "obstacles (default 0.3 when planning, 0 when checking)")
+                   help="car bodies at their nominal poses keep this distance (m) from each other "
+                        "(default 0.3 when planning, 0 when checking)")
     p.add_argument("--obstacle-clearance", type=float, metavar="M", default=None,
-                   help="a separate distance (m) to the obstacles (default: the body clearance)")
+                   help="... and this distance (m) from the obstacles (default 0.05 when planning; when checking, "
+                        "the body clearance)")
     p.add_argument("--budget", type=float, metavar="SECONDS", default=60.0, help="time budget (default 60)")
     p.add_argument("--nodes", type=int, metavar="N", default=2_000_000, help="node budget (default 2,000,000)")
     p.add_argument("--expansion", choices=("joint", "od"), default="joint",
@@ -54,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _options(args, defaults) -> dict:
     return {"no_handover": defaults["no_handover"] if args.no_handover is None else args.no_handover,
             "body_clearance": defaults["body_clearance"] if args.body_clearance is None else args.body_clearance,
-            "obstacle_clearance": args.obstacle_clearance}
+            "obstacle_clearance": defaults["obstacle_clearance"] if args.obstacle_clearance is None
+            else args.obstacle_clearance}
 
 
 def _error(msg: str) -> int:

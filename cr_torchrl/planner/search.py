@@ -12,9 +12,10 @@ same step) and ``body_clearance`` (the car bodies at the nominal poses of every 
 distance from each other and, unless ``obstacle_clearance`` gives another, from the obstacles; a ``leave``
 car counts at its arrival step and is gone after it).
 
-On parking_4v the plain optimum is 7 steps, and so it stays with no handover and 0.3 m between the car
-bodies; 0.3 m to the obstacles as well costs 3 steps (makespan 10), because a car turning diagonally into
-or out of a slot stands only 0.23 m from the parked cars beside it.
+On parking_4v the plain optimum is 7 steps, and so it stays with no handover, 0.3 m between the car bodies
+and 0.05 m (the optimisation's d_min) to the obstacles: the defaults. 0.3 m to the obstacles as well would
+cost 3 steps (makespan 10), because a car turning diagonally into or out of a slot stands only 0.23 m from
+the parked cars beside it; the continuous stage moves the cars off their nominal poses anyway.
 
 Cost of a step: ``STEP_COST + (number of cars that moved)``, so that the makespan dominates and the total
 moves break ties. The heuristic is ``STEP_COST * max_i d_i + sum_i d_i`` with ``d_i`` the BFS distance of
@@ -409,13 +410,13 @@ def _strategies(js: JointSearch, path: list[np.ndarray], source: dict) -> Strate
 
 
 def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, body_clearance: float = 0.3,
-         obstacle_clearance: float | None = None, time_budget_s: float = 60.0, node_budget: int = 2_000_000,
+         obstacle_clearance: float | None = 0.05, time_budget_s: float = 60.0, node_budget: int = 2_000_000,
          batch: int = 64, greedy_share: float = 0.2, expansion: str = "joint",
          progress: Callable[[dict], None] | None = None) -> PlanResult:
     """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
 
-    ``no_handover``, ``body_clearance`` (m, car to car and, by default, car to obstacle) and
-    ``obstacle_clearance`` (m, None: the body clearance) are the extra constraints of the module doc.
+    ``no_handover``, ``body_clearance`` (m, car to car) and ``obstacle_clearance`` (m, car to obstacle;
+    None: the body clearance) are the extra constraints of the module doc.
     ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
     at most ``greedy_share`` of the budget first finds some plan; A* then proves (or improves) it. Returns
     the best plan found, with ``status`` telling whether it is proven optimal.
