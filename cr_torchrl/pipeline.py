@@ -204,17 +204,21 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     return 0
 
 
+_exit_code = 0  # hydra.main drops the task's return value: keep the exit code here
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="pipeline")
-def _app(cfg) -> int:
+def _app(cfg) -> None:
+    global _exit_code
     hc = HydraConfig.get()
     cfg.out = hc.runtime.output_dir
     cfg.scenario_name = hc.runtime.choices["scenario"]
-    return run_pipeline(PipelineConfig(**OmegaConf.to_container(cfg, resolve=True)))
+    _exit_code = run_pipeline(PipelineConfig(**OmegaConf.to_container(cfg, resolve=True)))
 
 
 def main() -> None:
-    rc = _app()
-    sys.exit(rc or 0)
+    _app()
+    sys.exit(_exit_code)
 
 
 if __name__ == "__main__":
