@@ -131,6 +131,22 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     return prob
 
 
+def _refined(u: np.ndarray, dist_at, thr: float, dist: np.ndarray | None = None, near: float = 0.02,
+             k: int = 20):
+    """Distances on the grid u, resampled k times finer around every sample within ``near`` of thr: where
+    a corner passes a corner the distance has a sharp minimum that a grid of dt / 2 misses by millimetres."""
+    dist = dist_at(u) if dist is None else dist
+    close = np.nonzero(dist < thr + near)[0]
+    if not len(close):
+        return u, dist
+    lo, hi = np.maximum(close - 1, 0), np.minimum(close + 1, len(u) - 1)
+    extra = np.unique(np.concatenate([np.linspace(u[a], u[b], 2 * k + 1) for a, b in zip(lo, hi, strict=True)]))
+    uu = np.concatenate([u, extra])
+    dd = np.concatenate([dist, dist_at(extra)])
+    order = np.argsort(uu, kind="stable")
+    return uu[order], dd[order]
+
+
 def element_midpoints(elements, degree: int) -> list[float]:
     """The midpoints between consecutive collocation columns of the given elements (element units)."""
     tau = column_u(1, degree)
@@ -139,16 +155,26 @@ def element_midpoints(elements, degree: int) -> list[float]:
 
 
 def _violated(u: np.ndarray, dist: np.ndarray, thr: float, degree: int) -> list[float]:
-    """Points for the samples below thr: each such sample, and the midpoints between the columns of its
-    element and of the elements beside it. One point at the worst sample alone lets the next solve slide
-    the dip beside it, and the check would not come clean."""
-    bad = u[dist < thr]
-    if not len(bad):
+    """Points for the samples below thr: the worst sample of every run, the columns of its element and the
+    midpoints between them. One point at the worst sample alone lets the next solve slide the dip beside
+    it, and the check would not come clean."""
+    bad = dist < thr
+    if not bad.any():
         return []
-    last = int(np.ceil(u[-1] - 1e-9))
-    elems = {e for q in bad for e in (int(np.floor(q)) - 1, int(np.floor(q)), int(np.floor(q)) + 1)
-             if 0 <= e < last}
-    return sorted({ukey(q) for q in bad} | set(element_midpoints(elems, degree)))
+    last = max(int(np.ceil(u[-1] - 1e-9)), 1)
+    worst, k = [], 0
+    while k < len(u):
+        if bad[k]:
+            e = k
+            while e + 1 < len(u) and bad[e + 1]:
+                e += 1
+            worst.append(float(u[k + int(np.argmin(dist[k:e + 1]))]))
+            k = e + 1
+        else:
+            k += 1
+    elems = {min(int(np.floor(q)), last - 1) for q in u[bad]}
+    cols = [ukey(j + c) for j in elems for c in column_u(1, degree)[1:]]
+    return sorted({ukey(q) for q in worst} | set(cols) | set(element_midpoints(elems, degree)))
 
 
 def tight_points(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
@@ -216,18 +242,20 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         if ext < 1:
             continue
         u = np.linspace(0.0, ext, ext * n + 1)
-        dist = polygon_distance(bodies(i, u), bodies(j, u))
+        u, dist = _refined(u, lambda q, i=i, j=j: polygon_distance(bodies(i, q), bodies(j, q)), thr)
         min_pair = min(min_pair, float(dist.min()))
         cand_pairs[(i, j)] = [ukey(q) for q in _violated(u, dist, thr, d) if q > 0]
     new_static: dict[int, Points] = {}
     min_static = np.inf
     for i in guides:
         N = n_elements(Z[i], d)
-        u = np.linspace(0.0, N, max(N, 1) * n + 1)
-        P = bodies(i, u)
+        u0 = np.linspace(0.0, N, max(N, 1) * n + 1)
+        P = bodies(i, u0)
         cand: Points = {}
         for m, o in enumerate(scenario.obstacles):
-            dist = polygon_distance(P, np.asarray(o, float)[None])
+            O = np.asarray(o, float)[None]
+            u, dist = _refined(u0, lambda q, i=i, O=O: polygon_distance(bodies(i, q), O), thr,
+                               polygon_distance(P, O))
             min_static = min(min_static, float(dist.min()))
             cand[m] = [ukey(q) for q in _violated(u, dist, thr, d)]
         add = new_points(static_points[i], cand, tag)
