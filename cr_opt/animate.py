@@ -14,7 +14,6 @@ from PIL import Image  # noqa: E402
 
 from cr_opt.atomic import atomic_write  # noqa: E402
 from cr_opt.plots import PlotData, draw_lot, draw_scene, set_view, view_box  # noqa: E402
-from cr_opt.trajectories import publish  # noqa: E402
 
 
 def frame_times(data: PlotData, fps: int = 10, speed: float = 2.0, max_frames: int = 90) -> np.ndarray:
@@ -62,4 +61,4 @@ def write_gif(data: PlotData, path: str | Path, *, fps: int = 10, speed: float =
     buf = io.BytesIO()
     pal_frames[0].save(buf, format="GIF", save_all=True, append_images=pal_frames[1:], duration=durations,
                        loop=0, optimize=True, disposal=1)
-    return publish(atomic_write(path, lambda f: f.write(buf.getvalue())))
+    return atomic_write(path, lambda f: f.write(buf.getvalue()))

@@ -29,7 +29,6 @@ from cr_opt.atomic import atomic_write  # noqa: E402
 from cr_opt.geometry import body_polygon, front_axle  # noqa: E402
 from cr_opt.result import CarTrajectory, OptResult  # noqa: E402
 from cr_opt.scenario import Pose2, Scenario  # noqa: E402
-from cr_opt.trajectories import publish  # noqa: E402
 
 CAR_COLORS = ("#ff7700", "#00b8a0", "#7f7f7f", "#e0007a")  # orange, cyan, grey, magenta (paper order)
 CAR_DARK = ("#9c4700", "#00695c", "#404040", "#80004a")
@@ -263,7 +262,7 @@ def _save(fig, path: str | Path, dpi: int = 150) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
     plt.close(fig)
-    return publish(atomic_write(path, lambda f: f.write(buf.getvalue())))
+    return atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
 # ------------------------------------------------------------------------------------------------------

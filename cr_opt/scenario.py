@@ -14,6 +14,8 @@ from typing import Any
 
 import yaml
 
+from cr_opt.errors import InputError
+
 WALL = "#"
 FREE = "."
 MAP_CHARS = {WALL, FREE}
@@ -25,15 +27,8 @@ Cell = tuple[int, int]
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "conf" / "scenario"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError):
     """A scenario file or dict is invalid. The message names the source, the field and the fix."""
-
-    def __init__(self, source: str, field: str, problem: str, fix: str = ""):
-        self.source, self.field, self.problem, self.fix = source, field, problem, fix
-        msg = f"{source}: {field}: {problem}"
-        if fix:
-            msg += f" (fix: {fix})"
-        super().__init__(msg)
 
 
 @dataclass(frozen=True)

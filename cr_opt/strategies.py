@@ -14,21 +14,15 @@ from pathlib import Path
 from typing import Any
 
 from cr_opt.atomic import atomic_write_json
+from cr_opt.errors import InputError
 from cr_opt.scenario import Pose2, Scenario, ScenarioError, scenario_from_dict
 
 FORMAT = "cr-strategies/1"
 SOURCE_KINDS = ("dqn", "planner", "manual")
 
 
-class StrategiesError(ValueError):
+class StrategiesError(InputError):
     """A strategies file is invalid. The message names the file, the field and the fix."""
-
-    def __init__(self, source: str, field: str, problem: str, fix: str = ""):
-        self.source, self.field, self.problem = source, field, problem
-        msg = f"{source}: {field}: {problem}"
-        if fix:
-            msg += f" (fix: {fix})"
-        super().__init__(msg)
 
 
 @dataclass

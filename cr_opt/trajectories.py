@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from cr_opt.atomic import atomic_write_json
+from cr_opt.errors import InputError
 from cr_opt.result import SIGNALS, CarTrajectory, OptResult
 from cr_opt.scenario import Scenario, ScenarioError, scenario_from_dict
 
@@ -39,15 +39,8 @@ ARRAYS = ("t",) + SIGNALS
 REQUIRED = ("format", "scenario", "status", "Ts", "dt", "vehicles", "stages", "verification")
 
 
-class TrajectoriesError(ValueError):
+class TrajectoriesError(InputError):
     """A trajectories file is invalid. The message names the file, the field and the fix."""
-
-    def __init__(self, source: str, field: str, problem: str, fix: str = ""):
-        self.source, self.field, self.problem, self.fix = source, field, problem, fix
-        msg = f"{source}: {field}: {problem}"
-        if fix:
-            msg += f" (fix: {fix})"
-        super().__init__(msg)
 
 
 @dataclass
@@ -131,20 +124,12 @@ def result_to_dict(result: OptResult, *, config: dict[str, Any] | None = None,
     return _clean(d)
 
 
-def publish(path: Path) -> Path:
-    """Give a finished output the usual permissions (the atomic writer's temporary file is private)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
-    return path
-
-
 def write_trajectories(path: str | Path, data: OptResult | dict[str, Any], **kw: Any) -> Path:
     """Validate, then write atomically. ``data`` is an OptResult (``kw`` as for :func:`result_to_dict`)
     or an already built dict."""
     d = result_to_dict(data, **kw) if isinstance(data, OptResult) else _clean(data)
     validate_trajectories_dict(d, source=str(path))
-    return publish(atomic_write_json(path, d, indent=None))
+    return atomic_write_json(path, d, indent=None)
 
 
 # ------------------------------------------------------------------------------------------------------
