@@ -14,7 +14,7 @@ evaluation, checkpoints) and top-level ``seed``, ``num_threads``, ``resume``, ``
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -28,9 +28,9 @@ class ScenarioSchema:
     cell_size: float = 2.5
     map: list[str] = MISSING
     vehicles: list[Any] = MISSING
-    obstacles: Optional[list[Any]] = None
-    bounds: Optional[dict[str, Any]] = None
-    vehicle: Optional[dict[str, Any]] = None
+    obstacles: list[Any] | None = None
+    bounds: dict[str, Any] | None = None
+    vehicle: dict[str, Any] | None = None
 
 
 @dataclass
@@ -43,7 +43,7 @@ class EnvConfig:
     pixels_per_cell: int = 2  # 2: 28 x 28 observations; 10: the paper's 140 x 140
     max_steps: int = 500  # training episodes truncate here (and bootstrap): a truncation is not an MDP end
     eval_max_steps: int = 500  # the step limit of greedy evaluation and cr-rollout
-    arrival: Optional[Any] = None  # None: each car's on_arrival from the scenario; or leave/stay, or a list
+    arrival: Any | None = None  # None: each car's on_arrival from the scenario; or leave/stay, or a list
 
 
 @dataclass
@@ -65,16 +65,19 @@ class ModelConfig:
     channels: list[int] = field(default_factory=lambda: [8, 16])
     kernels: list[int] = field(default_factory=lambda: [2, 3])
     strides: list[int] = field(default_factory=lambda: [2, 1])
-    paddings: Optional[list[int]] = None
+    paddings: list[int] | None = None
     hidden: list[int] = field(default_factory=lambda: [128])
     dueling: bool = False
+    # choose only among moves that a wall does not refuse (those are never better than Stop); the mask is
+    # computed from the car's own cells, which its observation shows
+    legal_actions: bool = False
 
 
 @dataclass
 class CollectorConfig:
     frames_per_batch: int = 1024  # env frames (env steps x copies) per collected batch
     total_frames: int = 2_000_000  # env-frame budget
-    max_agent_steps: Optional[int] = None  # optional budget in agent-steps (car transitions)
+    max_agent_steps: int | None = None  # optional budget in agent-steps (car transitions)
     init_random_frames: int = 0  # frames collected with uniform random actions before learning
 
 
@@ -102,10 +105,10 @@ class LossConfig:
 @dataclass
 class OptimConfig:
     lr: float = 1e-3
-    lr_end: Optional[float] = None  # linear decay to lr_end over lr_decay_frac of the budget; None: constant
+    lr_end: float | None = None  # linear decay to lr_end over lr_decay_frac of the budget; None: constant
     lr_decay_frac: float = 0.7
     replay_ratio: float = 1.0  # car-samples trained on per car transition collected
-    max_grad_norm: Optional[float] = 10.0
+    max_grad_norm: float | None = 10.0
     weight_decay: float = 0.0
 
 
@@ -113,8 +116,11 @@ class OptimConfig:
 class ExplorationConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
-    decay_frac: Optional[float] = None  # decay over this fraction of collector.total_frames ...
-    decay_frames: Optional[int] = 100_000  # ... or over this many env frames
+    decay_frac: float | None = None  # decay over this fraction of collector.total_frames ...
+    decay_frames: int | None = 100_000  # ... or over this many env frames
+    # per-copy epsilons (Ape-X style): copy i of N explores with eps ** (1 + spread * i / (N - 1)), so some
+    # copies act almost greedily while others explore; 0 gives every copy the same eps
+    spread: float = 0.0
 
 
 @dataclass
@@ -151,7 +157,7 @@ class TrainConfig:
     seed: int = 0
     num_threads: int = 1
     device: str = "cpu"
-    resume: Optional[str] = None  # a run directory (or a checkpoint file) to continue
+    resume: str | None = None  # a run directory (or a checkpoint file) to continue
 
 
 def register_configs() -> None:

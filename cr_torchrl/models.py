@@ -17,9 +17,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
+from torchrl.data import Binary
+from torchrl.envs.transforms import Transform
 from torchrl.modules import EGreedyModule, QValueModule
 
 from cr_torchrl.grid.rules import N_ACTIONS
@@ -77,18 +80,71 @@ def build_qnet(model_cfg, obs_shape: Sequence[int]) -> SharedCNN:
                      hidden=list(model_cfg.hidden), dueling=bool(model_cfg.get("dueling", False)))
 
 
-def q_policy(net: nn.Module, action_spec) -> TensorDictSequential:
+MASK_KEY = (GROUP, "action_mask")
+
+
+def legal_actions(core, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+    """[..., 7] bool: the actions whose move is not refused by a wall (step 1 of the rules) and does not end
+    diagonally between two wall cells (the walled "X"). Both are never better than Stop: the car stays where
+    it is either way and is penalised ``r_c`` instead of ``r_s``; Stop is always legal. A car's own cells and
+    the walls are in its observation, so this mask is a function of the observation."""
+    front = np.asarray(front, dtype=np.int64)
+    back = np.asarray(back, dtype=np.int64)
+    out = np.ones((*front.shape[:-1], N_ACTIONS), dtype=bool)
+    for a in range(1, N_ACTIONS):
+        nf, nb = core.apply(front, back, np.full(front.shape[:-1], a, dtype=np.int64))
+        blocked = core.wall(nf) | core.wall(nb)
+        diag = (nf[..., 0] != nb[..., 0]) & (nf[..., 1] != nb[..., 1])
+        c1 = np.stack([nf[..., 0], nb[..., 1]], -1)
+        c2 = np.stack([nb[..., 0], nf[..., 1]], -1)
+        out[..., a] = ~(blocked | (diag & core.wall(c1) & core.wall(c2)))
+    return out
+
+
+class LegalActions(Transform):
+    """Adds ``("agents", "action_mask")`` [..., n_cars, 7] from each car's cells (``("agents", "info")``)."""
+
+    def __init__(self, core):
+        super().__init__(in_keys=[], out_keys=[MASK_KEY])
+        self.core = core
+
+    def _mask(self, td):
+        info = td.get((GROUP, "info"))
+        front = info.get("front").to(torch.int64).cpu().numpy()
+        back = info.get("back").to(torch.int64).cpu().numpy()
+        alive = td.get((GROUP, "mask")).cpu().numpy().astype(bool)
+        m = legal_actions(self.core, front, back)
+        m[~alive] = False
+        m[~alive, 0] = True  # finished cars: Stop only (their action is ignored)
+        return torch.from_numpy(m)
+
+    def _call(self, next_tensordict):
+        next_tensordict.set(MASK_KEY, self._mask(next_tensordict))
+        return next_tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        group = observation_spec[GROUP]
+        group["action_mask"] = Binary(n=N_ACTIONS, shape=(*group.shape, N_ACTIONS), dtype=torch.bool,
+                                      device=observation_spec.device)
+        return observation_spec
+
+
+def q_policy(net: nn.Module, action_spec, masked: bool = False) -> TensorDictSequential:
     """The greedy Q-value actor over the agent group: observation -> action_value -> action."""
-    value = TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action_value")])
-    qv = QValueModule(action_space=None, spec=action_spec,
+    in_keys = [(GROUP, "observation")]
+    value = TensorDictModule(net, in_keys=in_keys, out_keys=[(GROUP, "action_value")])
+    qv = QValueModule(action_space=None, spec=action_spec, action_mask_key=MASK_KEY if masked else None,
                       action_value_key=(GROUP, "action_value"),
                       out_keys=[(GROUP, "action"), (GROUP, "action_value"), (GROUP, "chosen_action_value")])
     return TensorDictSequential(value, qv)
 
 
-def egreedy(action_spec, eps: float) -> EGreedyModule:
+def egreedy(action_spec, eps: float, masked: bool = False) -> EGreedyModule:
     return EGreedyModule(spec=action_spec, eps_init=float(eps), eps_end=0.0, annealing_num_steps=1,
-                         action_key=(GROUP, "action"))
+                         action_key=(GROUP, "action"), action_mask_key=MASK_KEY if masked else None)
 
 
 def save_policy_file(path, net: SharedCNN, model_cfg: dict, meta: dict) -> None:

@@ -52,8 +52,12 @@ class RolloutResult:
 
 @torch.no_grad()
 def greedy_rollout(net: torch.nn.Module, scenario: str | Scenario | dict, options: EnvOptions,
-                   frames: bool = False) -> RolloutResult:
-    """Run the greedy policy of ``net`` ([..., 3, H, W] uint8 -> [..., 7]) on one copy of the scenario."""
+                   frames: bool = False, legal: bool = False) -> RolloutResult:
+    """Run the greedy policy of ``net`` ([..., 3, H, W] uint8 -> [..., 7]) on one copy of the scenario.
+
+    ``legal``: argmax only over the moves a wall does not refuse (as the policy was trained)."""
+    from cr_torchrl.models import legal_actions
+
     core, renderer = build_core(scenario, options)
     sc = core.scenario
     ids = [v.id for v in sc.vehicles]
@@ -74,7 +78,10 @@ def greedy_rollout(net: torch.nn.Module, scenario: str | Scenario | dict, option
                 break
             seen.add(key)
             obs = torch.from_numpy(renderer.render(state))  # [1, n, 3, H, W]
-            action = net(obs).argmax(-1).numpy()
+            q = net(obs)
+            if legal:
+                q = q.masked_fill(~torch.from_numpy(legal_actions(core, state.front, state.back)), -torch.inf)
+            action = q.argmax(-1).numpy()
             res = core.step(state, action)
             collisions += int((res.collided & res.active).sum())
             state = res.state
@@ -200,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     if scenario.n_vehicles != len(meta["scenario"]["vehicles"]):
         print(f"cr-rollout: note: the policy was trained with {len(meta['scenario']['vehicles'])} cars, "
               f"scenario {scenario.name} has {scenario.n_vehicles}", file=sys.stderr)
-    res = greedy_rollout(net, scenario, options, frames=True)
+    res = greedy_rollout(net, scenario, options, frames=True, legal=bool(meta.get("legal_actions", False)))
     source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": args.seed, "commit": git_commit(),
               "train_seed": meta.get("seed"), "makespan": res.makespan, "steps": res.steps,
               "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps")}

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -118,12 +117,17 @@ def nstep_car_transitions(data: TensorDict, n_steps: int, gamma: float) -> Tenso
     tl = last[sel]
     next_obs = nxt.get((GROUP, "observation"))
     M = e.numel()
-    return TensorDict({
+    out = TensorDict({
         GROUP: {"observation": obs[e, t, c], "action": action[e, t, c],
                 "mask": torch.ones(M, dtype=torch.bool), "steps_to_next_obs": m[sel].unsqueeze(-1)},
         "next": {GROUP: {"observation": next_obs[e, tl, c], "reward": R[sel].unsqueeze(-1).float(),
                          "done": done[e, tl, c].unsqueeze(-1), "terminated": term[e, tl, c].unsqueeze(-1)}},
     }, batch_size=[M])
+    amask = data.get((GROUP, "action_mask"), None)
+    if amask is not None:
+        out.set((GROUP, "action_mask"), amask[e, t, c])
+        out.set(("next", GROUP, "action_mask"), nxt.get((GROUP, "action_mask"))[e, tl, c])
+    return out
 
 
 class Priorities:
@@ -255,20 +259,27 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.num_threads))
     seed = int(cfg.seed)
-    torch.manual_seed(seed)
-    np.random.seed(seed)
+    torch.manual_seed(seed)  # the only RNG: exploration, replay sampling, init (the grid world is deterministic)
 
     scenario = scenario_of(cfg)
     options, eval_options = env_options(cfg), env_options(cfg, eval=True)
     env = make_env(cfg, scenario, options)
+    masked = bool(cfg.model.legal_actions)
+    if masked:
+        from torchrl.envs import TransformedEnv
+
+        from cr_torchrl.envs.options import build_core
+        from cr_torchrl.models import LegalActions
+
+        env = TransformedEnv(env, LegalActions(build_core(scenario, options)[0]))
     env.set_seed(seed)
     n_cars = scenario.n_vehicles
     action_spec = env.full_action_spec_unbatched
     obs_shape = tuple(env.observation_spec[GROUP, "observation"].shape[-3:])
 
     net = build_qnet(cfg.model, obs_shape)
-    policy = q_policy(net, action_spec)
-    explore = egreedy(action_spec, cfg.exploration.eps_start)
+    policy = q_policy(net, action_spec, masked=masked)
+    explore = egreedy(action_spec, cfg.exploration.eps_start, masked=masked)
     from tensordict.nn import TensorDictSequential
 
     explore_policy = TensorDictSequential(policy, explore)
@@ -325,7 +336,6 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
         if hasattr(updater, "_steps"):
             updater._steps = resume_ckpt.get("updater_steps", 0)
         torch.set_rng_state(resume_ckpt["rng"]["torch"])
-        np.random.set_state(resume_ckpt["rng"]["numpy"])
 
     logger = None
     if cfg.logger.backend == "tensorboard":
@@ -339,7 +349,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
         if logger is not None:
             logger.log_scalar(name, float(value), step=frames)
 
-    meta = {"scenario": scenario.to_dict(), "seed": seed, "preset": cfg.preset,
+    meta = {"scenario": scenario.to_dict(), "seed": seed, "preset": cfg.preset, "legal_actions": masked,
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
                             "max_steps": int(cfg.env.eval_max_steps), "arrival": OmegaConf.to_container(
                                 cfg.env, resolve=True)["arrival"], "pixels_per_cell": int(cfg.env.pixels_per_cell)}}
@@ -358,12 +368,12 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
                              "elapsed": elapsed_before + time.time() - t_start},
                 "stats": stats.state_dict(), "history": history, "best": best,
                 "updater_steps": getattr(updater, "_steps", 0),
-                "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}
+                "rng": {"torch": torch.get_rng_state()}}
         return atomic_torch_save(ckpt, checkpoint_path(run_dir))
 
     def evaluate() -> dict[str, Any]:
         nonlocal n_evals
-        res = greedy_rollout(net, scenario, eval_options, frames=bool(cfg.logger.eval_image))
+        res = greedy_rollout(net, scenario, eval_options, frames=bool(cfg.logger.eval_image), legal=masked)
         n_evals += 1
         ev = {"frames": frames, "agent_steps": agent_steps, "success": res.success, "complete": res.complete,
               "arrived": sum(res.arrived.values()), "collisions": res.collisions, "makespan": res.makespan,
@@ -393,6 +403,10 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     lr_end = cfg.optim.lr_end
     init_random = int(cfg.collector.init_random_frames)
     progress = Progress(str(cfg.logger.progress), total_frames)
+    n_copies = int(cfg.env.num_envs)
+    spread = float(cfg.exploration.spread)
+    eps_pow = (1.0 + spread * torch.arange(n_copies, dtype=torch.float32).view(-1, 1) / max(n_copies - 1, 1)
+               if spread > 0 and n_copies > 1 else torch.ones(()))
     next_eval = (frames // int(cfg.train.eval_interval) + 1) * int(cfg.train.eval_interval)
     ckpt_int = int(cfg.train.checkpoint_interval)
     next_ckpt = (frames // ckpt_int + 1) * ckpt_int if ckpt_int > 0 else math.inf
@@ -410,7 +424,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
             n_batches += 1
             # exploration and learning-rate schedules (set directly: EGreedyModule.step is a Python loop)
             eps = linear(cfg.exploration.eps_start, cfg.exploration.eps_end, frames / max(eps_frames, 1))
-            explore.eps.fill_(1.0 if frames < init_random else eps)
+            explore.eps = (torch.ones(()) if frames < init_random else eps ** eps_pow)
             lr = float(cfg.optim.lr) if lr_end is None else linear(
                 float(cfg.optim.lr), float(lr_end), frames / max(cfg.optim.lr_decay_frac * total_frames, 1))
             for g in optim.param_groups:
@@ -461,13 +475,13 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
                 t_log, f_log = now, frames
                 log("train/loss", last_loss)
                 log("train/q_mean", last_q)
-                log("train/epsilon", float(explore.eps))
+                log("train/epsilon", float(explore.eps.float().mean()))
                 log("train/lr", lr)
                 log("train/frames_per_s", fps)
                 log("train/agent_steps", agent_steps)
                 log("train/updates", updates)
 
-            info = {"eps": float(explore.eps), "loss": last_loss, "q": last_q, "upd": updates,
+            info = {"eps": float(explore.eps.float().mean()), "loss": last_loss, "q": last_q, "upd": updates,
                     "succ": float(np.mean([e["success"] for e in recent_eps])) if recent_eps else float("nan"),
                     "best_eval": f"{best.get('arrived', 0)}/{n_cars}"}
             progress.update(frames, total_frames, info)

@@ -11,7 +11,7 @@ import torch
 
 from cr_opt.strategies import StrategiesError, load_strategies, validate_strategies_dict, write_strategies
 from cr_torchrl.envs.options import EnvOptions
-from cr_torchrl.grid.rules import B, F, FL, FR
+from cr_torchrl.grid.rules import FL, FR, B, F
 from cr_torchrl.models import SharedCNN, save_policy_file
 from cr_torchrl.rollout import greedy_rollout, main, to_strategies
 
@@ -103,3 +103,18 @@ def test_cli_from_run_dir_and_other_scenario(tmp_path):
     assert st.scenario.name == "parking_1v" and rc == (0 if st.complete else 2)
     assert st.source["checkpoint"].endswith("policy.pt") and st.source["seed"] == 0
     assert np.all([len(s) <= 21 for s in st.states.values()])
+
+
+def test_legal_actions_mask_at_start():
+    from cr_torchrl.envs.options import build_core
+    from cr_torchrl.models import legal_actions
+
+    core, _ = build_core("parking_1v", EnvOptions(pixels_per_cell=2))
+    st = core.reset(1)
+    m = legal_actions(core, st.front, st.back)[0, 0]
+    # car 0 faces up from the aisle into the upper slot: FR and FL turn into walls
+    assert m.tolist() == [True, False, True, False, True, True, True]
+    # every masked-out move really is refused by a wall (or ends in a walled X) when taken alone
+    for a in np.nonzero(~m)[0]:
+        res = core.step(core.reset(1), np.array([[a]]))
+        assert res.collided[0, 0] and (res.state.front == st.front).all()

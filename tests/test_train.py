@@ -52,7 +52,7 @@ def test_config_groups_and_schema():
     assert cfg.model.name == "small" and cfg.env.backend == "pettingzoo" and len(cfg.scenario.vehicles) == 3
     with pytest.raises(Exception, match="chanels"):
         cfg_of("model.chanels=[1]")
-    with pytest.raises(Exception):
+    with pytest.raises(Exception, match="scale"):  # noqa: B017 - Hydra wraps the schema's type error
         cfg_of("reward.scale=abc")
 
 

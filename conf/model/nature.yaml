@@ -6,3 +6,4 @@ strides: [4, 2, 1]
 paddings: null
 hidden: [512]
 dueling: false
+legal_actions: false

@@ -7,3 +7,4 @@ strides: [2, 1]
 paddings: [0, 1]
 hidden: [128]
 dueling: false
+legal_actions: false
