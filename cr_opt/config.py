@@ -59,8 +59,9 @@ class OptConfig:
     Ts_bounds: tuple[float, float] = (0.5, 10.0)
     shrink: float = 0.5
     d_min: float = 0.05
-    clearance_margin: float = 0.005  # the NLPs ask d_min + this at their points: room for dips between them
+    clearance_margin: float = 0.01  # the NLPs ask d_min + this at their points: room for dips between them
     tight_margin: float = 0.1  # m, where a warm start is within d_min + this, blocks also sit between columns
+    refine_points: int = 16  # uniform block points per element that the exact check finds violated
     cost: str = "paper"
     final: str = "paper"
     final_heading_tol: float = math.pi / 10
@@ -112,6 +113,7 @@ class OptConfig:
         pos_int("max_iter")
         pos_int("active_set_rounds", 0)
         pos_int("dense_check_points")
+        pos_int("refine_points")
         pos_int("print_level", 0)
         for n in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "final_heading_tol"):
             pos_num(n)

@@ -90,7 +90,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
                           objective=None if not np.isfinite(sol.objective) else sol.objective,
                           vehicle=vehicle, success=sol.success,
                           extra={"build_seconds": sol.build_seconds, "variables": sol.size[0],
-                                 "constraints": sol.size[1], **extra})
+                                 "constraints": sol.size[1], "max_violation": sol.max_violation, **extra})
         records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
         say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {sol.seconds:.2f} s "

@@ -5,7 +5,7 @@ Ts_bar: 3.0               # s, fixed RL-step duration of the single-car stages; 
 Ts_bounds: [0.5, 10.0]    # s, bounds on the shared Ts of the joint stage
 shrink: 0.5               # m, inward shrink of the strategy-guided squares
 d_min: 0.05               # m, minimum clearance
-clearance_margin: 0.005   # m, the NLPs ask d_min + this at their points (room for dips between them)
+clearance_margin: 0.01    # m, the NLPs ask d_min + this at their points (room for dips between them)
 tight_margin: 0.1         # m, blocks between columns too where a warm start is within d_min + this
 cost: paper               # paper: delta^2 + v^2 omega^2 + a^2 + 1 | authors: a^2 + v^2 omega^2 + delta^2, + T^2
 final: paper              # paper: Table 1 box (goal back cell, heading +- final_heading_tol) | authors
@@ -20,6 +20,7 @@ pair_margin: 1.5          # m, car-car blocks only where the warm start is close
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
 obstacle_margin: 1.0      # m, static blocks only where the warm start is closer; null = all
+refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 print_level: 0            # IPOPT print level

@@ -154,10 +154,12 @@ def element_midpoints(elements, degree: int) -> list[float]:
     return sorted({ukey(j + m) for j in elements for m in mids})
 
 
-def _violated(u: np.ndarray, dist: np.ndarray, thr: float, degree: int) -> list[float]:
-    """Points for the samples below thr: the worst sample of every run, the columns of its element and the
-    midpoints between them. One point at the worst sample alone lets the next solve slide the dip beside
-    it, and the check would not come clean."""
+def _violated(u: np.ndarray, dist: np.ndarray, thr: float, degree: int, fine: int) -> list[float]:
+    """Points for the samples below thr: the worst sample of every run, and the columns, the midpoints
+    between them and a uniform grid of ``fine`` points of its element. The distance of two polygons has
+    kinks (where the closest features change), and the solver slides such a kink between any sparse set of
+    points, so the violated element and its neighbours get points at a spacing the clearance margin can
+    absorb."""
     bad = dist < thr
     if not bad.any():
         return []
@@ -172,9 +174,14 @@ def _violated(u: np.ndarray, dist: np.ndarray, thr: float, degree: int) -> list[
             k = e + 1
         else:
             k += 1
-    elems = {min(int(np.floor(q)), last - 1) for q in u[bad]}
+    elems = {e for q in u[bad] for e in range(int(np.floor(q)) - 1, int(np.floor(q)) + 2) if 0 <= e < last}
     cols = [ukey(j + c) for j in elems for c in column_u(1, degree)[1:]]
-    return sorted({ukey(q) for q in worst} | set(cols) | set(element_midpoints(elems, degree)))
+    grid = [ukey(j + (k + 0.5) / fine) for j in elems for k in range(fine)]
+    # and a cluster around each worst sample: the kink moves a little each round
+    step = 1.0 / (4 * fine)
+    cluster = [ukey(q + k * step) for q in worst for k in range(-8, 9) if 0 <= q + k * step <= last]
+    return sorted({ukey(q) for q in worst} | set(cols) | set(grid) | set(cluster)
+                  | set(element_midpoints(elems, degree)))
 
 
 def tight_points(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
@@ -244,7 +251,7 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         u = np.linspace(0.0, ext, ext * n + 1)
         u, dist = _refined(u, lambda q, i=i, j=j: polygon_distance(bodies(i, q), bodies(j, q)), thr)
         min_pair = min(min_pair, float(dist.min()))
-        cand_pairs[(i, j)] = [ukey(q) for q in _violated(u, dist, thr, d) if q > 0]
+        cand_pairs[(i, j)] = [ukey(q) for q in _violated(u, dist, thr, d, config.refine_points) if q > 0]
     new_static: dict[int, Points] = {}
     min_static = np.inf
     for i in guides:
@@ -257,7 +264,7 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
             u, dist = _refined(u0, lambda q, i=i, O=O: polygon_distance(bodies(i, q), O), thr,
                                polygon_distance(P, O))
             min_static = min(min_static, float(dist.min()))
-            cand[m] = [ukey(q) for q in _violated(u, dist, thr, d)]
+            cand[m] = [ukey(q) for q in _violated(u, dist, thr, d, config.refine_points)]
         add = new_points(static_points[i], cand, tag)
         if add:
             new_static[i] = add
