@@ -71,6 +71,9 @@ class ModelConfig:
     # choose only among moves that a wall does not refuse (those are never better than Stop); the mask is
     # computed from the car's own cells, which its observation shows
     legal_actions: bool = False
+    # a fixed first layer that re-encodes each grid cell's pixels as a one-hot object class (wall, free,
+    # car front/back or goal front/back of each colour), then the CNN runs on the [classes, 14, 14] grid
+    decode_cells: bool = False
 
 
 @dataclass

@@ -30,13 +30,56 @@ from cr_torchrl.grid.rules import N_ACTIONS
 GROUP = "agents"
 
 
+class CellDecoder(nn.Module):
+    """A fixed (not learned) first layer: RGB pixels -> one-hot object class per grid cell.
+
+    Each cell of ``ppc`` x ``ppc`` pixels is read at two pixels: its centre gives the colour (an entry of the
+    renderer's palette: free, wall, or car slot s front/back), and a marker pixel tells a car (a filled
+    cell) from a goal (a checkerboard below 4 px per cell, a disc above: the marker pixel is black for a
+    goal). Output ``[B, 2 + 4 * slots, H / ppc, W / ppc]`` float. It only re-encodes what the image shows.
+    """
+
+    def __init__(self, ppc: int):
+        super().__init__()
+        from cr_torchrl.grid.render import PALETTE
+
+        self.ppc = int(ppc)
+        colours = [tuple(int(c) for c in PALETTE[i]) for i in range(len(PALETTE))]
+        # unique colours in palette order: 0 free, 1 wall, then (front, back) of each slot (goal = car colour)
+        uniq = []
+        for c in colours:
+            if c not in uniq:
+                uniq.append(c)
+        codes = torch.tensor([(r << 16) | (g << 8) | b for r, g, b in uniq], dtype=torch.int64)
+        order = torch.argsort(codes)
+        self.register_buffer("codes", codes[order], persistent=False)
+        self.register_buffer("classes", order, persistent=False)  # sorted position -> class index
+        self.n_colour = len(uniq)
+        self.n_out = self.n_colour + (self.n_colour - 2)  # car cells, then goal cells of each car colour
+        self.marker = (0, 1) if self.ppc < 4 else (0, 0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p, c = self.ppc, self.ppc // 2
+        centre = x[:, :, c::p, c::p].to(torch.int64)
+        mark = x[:, :, self.marker[0]::p, self.marker[1]::p]
+        code = (centre[:, 0] << 16) | (centre[:, 1] << 8) | centre[:, 2]  # [B, h, w]
+        pos = torch.searchsorted(self.codes, code).clamp(max=len(self.codes) - 1)
+        cls = self.classes[pos]
+        is_goal = (mark.sum(1) == 0) & (cls >= 2)
+        cls = torch.where(is_goal, cls + self.n_colour - 2, cls)
+        return nn.functional.one_hot(cls, self.n_out).permute(0, 3, 1, 2).float()
+
+
 class SharedCNN(nn.Module):
     """uint8 images ``[..., 3, H, W]`` -> action values ``[..., n_actions]``."""
 
     def __init__(self, in_shape: Sequence[int], channels: Sequence[int] = (8, 16), kernels: Sequence[int] = (2, 3),
                  strides: Sequence[int] = (2, 1), paddings: Sequence[int] | None = None,
-                 hidden: Sequence[int] = (128,), n_actions: int = N_ACTIONS, dueling: bool = False):
+                 hidden: Sequence[int] = (128,), n_actions: int = N_ACTIONS, dueling: bool = False,
+                 decode_cells: int | None = None):
         super().__init__()
+        self.decoder = CellDecoder(decode_cells) if decode_cells else None
+        self.decode_cells = decode_cells
         if not (len(channels) == len(kernels) == len(strides)):
             raise ValueError(f"model: channels {list(channels)}, kernels {list(kernels)} and strides "
                              f"{list(strides)} must have the same length")
@@ -44,14 +87,14 @@ class SharedCNN(nn.Module):
         if len(paddings) != len(channels):
             raise ValueError(f"model: paddings {paddings} must have one entry per conv layer")
         layers: list[nn.Module] = []
-        c_in = in_shape[0]
+        c_in = self.decoder.n_out if self.decoder is not None else in_shape[0]
         for c, k, s, p in zip(channels, kernels, strides, paddings):
             layers += [nn.Conv2d(c_in, c, k, s, padding=p), nn.ReLU()]
             c_in = c
         layers.append(nn.Flatten())
         self.features = nn.Sequential(*layers)
         with torch.no_grad():
-            n_feat = self.features(torch.zeros(1, *in_shape)).shape[-1]
+            n_feat = self.features(self._prep(torch.zeros(1, *in_shape, dtype=torch.uint8))).shape[-1]
         head: list[nn.Module] = []
         d = n_feat
         for h in hidden:
@@ -63,9 +106,14 @@ class SharedCNN(nn.Module):
         self.value = nn.Linear(d, 1) if dueling else None
         self.in_shape = tuple(in_shape)
 
+    def _prep(self, x: torch.Tensor) -> torch.Tensor:
+        if self.decoder is not None:
+            return self.decoder(x)
+        return x.float().div_(255.0)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         lead = obs.shape[:-3]
-        x = obs.reshape(-1, *obs.shape[-3:]).float().div_(255.0)
+        x = self._prep(obs.reshape(-1, *obs.shape[-3:]))
         h = self.head(self.features(x))
         q = self.out(h)
         if self.value is not None:
@@ -73,11 +121,14 @@ class SharedCNN(nn.Module):
         return q.reshape(*lead, q.shape[-1])
 
 
-def build_qnet(model_cfg, obs_shape: Sequence[int]) -> SharedCNN:
-    return SharedCNN(obs_shape, channels=list(model_cfg.channels), kernels=list(model_cfg.kernels),
-                     strides=list(model_cfg.strides),
-                     paddings=list(model_cfg.paddings) if model_cfg.get("paddings") is not None else None,
-                     hidden=list(model_cfg.hidden), dueling=bool(model_cfg.get("dueling", False)))
+def build_qnet(model_cfg, obs_shape: Sequence[int], ppc: int | None = None) -> SharedCNN:
+    """The Q-network of a model config (a DictConfig or the dict stored in a policy file)."""
+    m = dict(model_cfg)
+    decode = m.get("decode_cells", False)
+    return SharedCNN(obs_shape, channels=list(m["channels"]), kernels=list(m["kernels"]), strides=list(m["strides"]),
+                     paddings=list(m["paddings"]) if m.get("paddings") is not None else None,
+                     hidden=list(m["hidden"]), dueling=bool(m.get("dueling", False)),
+                     decode_cells=int(m.get("ppc") or ppc) if decode else None)
 
 
 MASK_KEY = (GROUP, "action_mask")
@@ -151,7 +202,8 @@ def save_policy_file(path, net: SharedCNN, model_cfg: dict, meta: dict) -> None:
     """A small self-contained policy file: weights + the architecture, no training config needed."""
     from cr_torchrl.checkpoint import atomic_torch_save
 
-    atomic_torch_save({"kind": "cr-policy/1", "model": dict(model_cfg), "in_shape": list(net.in_shape),
+    atomic_torch_save({"kind": "cr-policy/1", "model": {**dict(model_cfg), "ppc": net.decode_cells},
+                       "in_shape": list(net.in_shape),
                        "state_dict": net.state_dict(), "meta": meta}, path)
 
 
@@ -159,9 +211,7 @@ def load_policy_file(path) -> tuple[SharedCNN, dict]:
     data = torch.load(path, map_location="cpu", weights_only=False)
     if data.get("kind") != "cr-policy/1":
         raise ValueError(f"{path}: not a cr-policy/1 file (kind={data.get('kind')!r})")
-    m = data["model"]
-    net = SharedCNN(data["in_shape"], channels=m["channels"], kernels=m["kernels"], strides=m["strides"],
-                    paddings=m.get("paddings"), hidden=m["hidden"], dueling=bool(m.get("dueling", False)))
+    net = build_qnet(data["model"], data["in_shape"])
     net.load_state_dict(data["state_dict"])
     net.eval()
     return net, data

@@ -166,7 +166,7 @@ def resolve_policy(path: str | Path) -> Path:
 
 def load_for_rollout(path: str | Path):
     """(net, meta) from a policy file or a training checkpoint. meta holds scenario, env options, seed."""
-    from cr_torchrl.models import SharedCNN, load_policy_file
+    from cr_torchrl.models import build_qnet, load_policy_file
 
     p = resolve_policy(path)
     data = torch.load(p, map_location="cpu", weights_only=False)
@@ -174,10 +174,7 @@ def load_for_rollout(path: str | Path):
         net, data = load_policy_file(p)
         return net, data["meta"], p
     if data.get("kind") == "cr-checkpoint/1":
-        m = data["policy"]["model"]
-        net = SharedCNN(data["policy"]["in_shape"], channels=m["channels"], kernels=m["kernels"],
-                        strides=m["strides"], paddings=m.get("paddings"), hidden=m["hidden"],
-                        dueling=bool(m.get("dueling", False)))
+        net = build_qnet(data["policy"]["model"], data["policy"]["in_shape"])
         net.load_state_dict(data["policy"]["state_dict"])
         return net, data["policy"]["meta"], p
     raise ValueError(f"{p}: neither a cr-policy/1 file nor a cr-checkpoint/1 checkpoint")

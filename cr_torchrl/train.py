@@ -277,7 +277,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     action_spec = env.full_action_spec_unbatched
     obs_shape = tuple(env.observation_spec[GROUP, "observation"].shape[-3:])
 
-    net = build_qnet(cfg.model, obs_shape)
+    net = build_qnet(cfg.model, obs_shape, ppc=int(cfg.env.pixels_per_cell))
     policy = q_policy(net, action_spec, masked=masked)
     explore = egreedy(action_spec, cfg.exploration.eps_start, masked=masked)
     from tensordict.nn import TensorDictSequential
@@ -353,7 +353,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
                             "max_steps": int(cfg.env.eval_max_steps), "arrival": OmegaConf.to_container(
                                 cfg.env, resolve=True)["arrival"], "pixels_per_cell": int(cfg.env.pixels_per_cell)}}
-    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
+    model_cfg = {**OmegaConf.to_container(cfg.model, resolve=True), "ppc": int(cfg.env.pixels_per_cell)}
 
     def save_checkpoint() -> Path:
         n_buf = len(rb)

@@ -7,3 +7,4 @@ paddings: null
 hidden: [512]
 dueling: false
 legal_actions: false
+decode_cells: false

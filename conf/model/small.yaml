@@ -8,3 +8,4 @@ paddings: [0, 1]
 hidden: [128]
 dueling: false
 legal_actions: false
+decode_cells: false
