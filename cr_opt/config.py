@@ -49,8 +49,10 @@ class OptConfig:
     and the problem re-solved, at most ``active_set_rounds`` times (a violation adds blocks at the midpoints
     between the collocation columns of its element; elements where the warm start comes within
     ``tight_margin`` of d_min get them from the start). The NLPs require ``d_min + clearance_margin`` at
-    their points, so that the clearance between points stays above d_min - 1e-3. ``obstacle_margin`` does the same for
-    the static obstacles (None: every obstacle at every point).
+    their points. Consecutive block points less than 0.6 element apart are joined into intervals whose two
+    ends share one separating direction, which keeps the clearance between the points (see
+    ``cr_opt.stages.obca.intervals``); the exact check is then usually clean after the first solve.
+    ``obstacle_margin`` prunes the static obstacles the same way (None: every obstacle at every point).
     """
 
     degree: int = 5

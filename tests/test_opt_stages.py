@@ -14,7 +14,7 @@ from cr_opt.model import bicycle_np
 from cr_opt.polytopes import body_vertices, hrep_from_vertices
 from cr_opt.stages import bezier_states, build_guided, build_obca, build_static_dual_ws, static_selection
 from cr_opt.stages.joint import build_pair_dual, pair_point_distances, pair_selection
-from cr_opt.stages.obca import pair_duals_from, static_duals_from
+from cr_opt.stages.obca import intervals, pair_duals_from, static_duals_from
 from cr_opt.strategies import load_strategies
 
 CFG = OptConfig(degree=3, elements_per_step=2)
@@ -75,12 +75,24 @@ def test_hobca_duals_bound_the_exact_distance(backout):
     gv = np.array([x1, y1, -x0, -y0])
     for m, O in enumerate(A_b):
         A, b = hrep_from_vertices(O)
-        lam, mu = duals.lam[(m, 0)], duals.mu[(m, 0)]
-        bound = np.einsum("kn,kn->n", A @ Z[:2] - b[:, None], lam) - gv @ mu
         exact = np.array([exact_distance(P[c], O) for c in range(Z.shape[1])])
-        assert np.all(bound <= exact + 1e-3)  # weak duality
+        best = np.full(Z.shape[1], -np.inf)
+        for c, lam, mu in _static_pieces(duals.vals[(m, 0)], pts[(m, 0)]):
+            bound = (A @ Z[:2, c] - b) @ lam - gv @ mu
+            assert bound <= exact[c] + 1e-3  # weak duality, at every end of every interval
+            best[c] = max(best[c], bound)
         far = exact > 0.2
-        assert np.allclose(bound[far], exact[far], atol=2e-2)  # and tight where separated
+        assert np.all(best[far] >= exact[far] - 0.1)  # and nearly tight where separated
+
+
+def _static_pieces(vals, us):
+    """(point, lambda, mu) for every end of every interval and every single point of one block."""
+    ia, ib, single = intervals(list(us))
+    out = []
+    for q, (a, b) in enumerate(zip(ia, ib, strict=True)):
+        out += [(a, vals["lamI"][:, q], vals["muA"][:, q]), (b, vals["lamI"][:, q], vals["muB"][:, q])]
+    out += [(c, vals["lamS"][:, q], vals["muS"][:, q]) for q, c in enumerate(single)]
+    return out
 
 
 def test_obca_stage_is_collision_free_at_its_points(backout):
@@ -118,10 +130,32 @@ def test_pair_selection_and_joint_duals():
     t = np.array(every[(0, 1, 0)]) * h
     zi = evaluate(Zs[0], np.zeros((2, N)), h, CFG.degree, t)[0]
     zj = evaluate(Zs[1], np.zeros((2, N)), h, CFG.degree, t)[0]
-    for q in range(len(t)):
-        def b_of(z):
-            R = np.array([[math.cos(z[2]), -math.sin(z[2])], [math.sin(z[2]), math.cos(z[2])]])
-            return g + G @ R.T @ z[:2]
-        bound = -b_of(zi[:, q]) @ pd.lij[(0, 1, 0)][:, q] - b_of(zj[:, q]) @ pd.lji[(0, 1, 0)][:, q]
-        assert bound <= dist[q] + 1e-3
-        assert bound == pytest.approx(dist[q], abs=2e-2)
+    def b_of(z):
+        R = np.array([[math.cos(z[2]), -math.sin(z[2])], [math.sin(z[2]), math.cos(z[2])]])
+        return g + G @ R.T @ z[:2]
+
+    vals = pd.vals[(0, 1, 0)]
+    ia, ib, single = intervals(every[(0, 1, 0)])
+    assert not single  # consecutive columns are joined by intervals
+    for q, (a, b) in enumerate(zip(ia, ib, strict=True)):
+        for c, end in ((a, "A"), (b, "B")):
+            bound = -b_of(zi[:, c]) @ vals[f"lij{end}"][:, q] - b_of(zj[:, c]) @ vals[f"lji{end}"][:, q]
+            assert bound <= dist[c] + 1e-3  # weak duality
+            assert bound >= min(dist[c] - 0.3, 0.3)  # and certifies the separation (one direction for
+            # both ends of an interval is conservative while the cars pass each other)
+
+
+def test_intervals_join_close_points_only():
+    a, b, single = intervals([0.0, 0.3, 0.5, 2.0, 2.4, 5.0])
+    assert (a, b, single) == ([0, 1, 3], [1, 2, 4], [5])
+
+
+def test_pair_extent_follows_stay_and_leave():
+    from types import SimpleNamespace as NS
+
+    from cr_opt.stages.joint import pair_extent
+    stay, leave = NS(on_arrival="stay"), NS(on_arrival="leave")
+    assert pair_extent(leave, leave, 10, 20) == 10  # the first to leave ends the pair
+    assert pair_extent(stay, leave, 10, 20) == 20  # a parked car stays an obstacle for the other
+    assert pair_extent(leave, stay, 10, 20) == 10  # the other has left before this one ends
+    assert pair_extent(stay, stay, 10, 20) == 20

@@ -154,46 +154,93 @@ def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: flo
     return {(m, tag): [us[c] for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
 
 
+MAX_GAP = 0.6  # element units: consecutive block points closer than this are joined by an interval
+
+
 @dataclass
-class StaticDuals:
-    """Dual blocks of one car: per block key (m, tag), lambda (rows of A_m, n) and mu (4, n) at its points."""
+class Duals:
+    """Dual variables of a set of blocks, by block key and variable suffix, and the points they belong to."""
 
     points: Points
-    lam: dict[int, np.ndarray] = field(default_factory=dict)
-    mu: dict[int, np.ndarray] = field(default_factory=dict)
+    vals: dict = field(default_factory=dict)  # key -> {suffix: array}
+
+
+StaticDuals = Duals
+PairDuals = Duals
+
+
+def intervals(us: list[float]) -> tuple[list[int], list[int], list[int]]:
+    """(a, b, singles): consecutive point indices joined by an interval (gap <= MAX_GAP), and the points in
+    no interval.
+
+    On an interval both ends share one separating direction. The clearance along a fixed direction has no
+    sharp minimum between the ends (only the max of the per-point bounds has: where the closest features
+    swap, the distance is V-shaped, and a solver slides that V between any set of points), so the interval
+    form keeps the clearance between the points too."""
+    a = [k for k in range(len(us) - 1) if us[k + 1] - us[k] <= MAX_GAP]
+    b = [k + 1 for k in a]
+    inside = set(a) | set(b)
+    return a, b, [k for k in range(len(us)) if k not in inside]
+
+
+def _init(init: Duals | None, key, us, suffix: str, default: float):
+    if init is not None and key in init.vals and list(init.points.get(key, [])) == list(us):
+        return init.vals[key].get(suffix, default)
+    return default
 
 
 def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Points, d_min: float | None,
-                    init: StaticDuals | None = None) -> list:
+                    init: Duals | None = None) -> list:
     """Static OBCA blocks; ``at(us)`` gives the car's states (symbolic or numeric) at element coordinates.
-    With ``d_min`` None the distance bounds are returned (for the warm start's objective) instead of
-    constrained."""
+    Intervals share lambda (hence the separating direction A' lambda) between their two ends, each end has
+    its own mu. With ``d_min`` None the distance bounds are returned (for the warm start's objective)
+    instead of constrained."""
     G, g = body_hrep(scenario.vehicle)
     dists = []
     for key, us in points.items():
         if not us:
             continue
         A, b = obstacle_hreps(scenario)[key[0]]
-        ok = init is not None and key in init.lam and list(init.points.get(key, [])) == list(us)
         nm = f"{prefix}obs{block_name(key)}"
-        lam = nlp.var(f"{nm}lam", A.shape[0], len(us), 0.0, INF, init.lam[key] if ok else 0.05)
-        mu = nlp.var(f"{nm}mu", G.shape[0], len(us), 0.0, INF, init.mu[key] if ok else 0.05)
-        dist, eq, nrm = static_block(A, b, G, g, at(us)[:3, :], lam, mu)
-        nlp.subject_to(eq, name=f"{nm}eq")
-        nlp.subject_to(nrm, -INF, 1.0, name=f"{nm}nrm")
-        if d_min is None:
-            dists.append(ca.vec(dist))
-        else:
-            nlp.subject_to(dist, d_min, INF, name=f"{nm}dist")
+        ia, ib, single = intervals(list(us))
+        poses = at(us)[:3, :]
+        parts = []
+        if ia:
+            lam = nlp.var(f"{nm}lamI", A.shape[0], len(ia), 0.0, INF, _init(init, key, us, "lamI", 0.05))
+            for end, idx in (("A", ia), ("B", ib)):
+                mu = nlp.var(f"{nm}mu{end}", G.shape[0], len(idx), 0.0, INF, _init(init, key, us, f"mu{end}", 0.05))
+                parts.append((end, static_block(A, b, G, g, poses[:, idx], lam, mu)))
+        if single:
+            lam = nlp.var(f"{nm}lamS", A.shape[0], len(single), 0.0, INF, _init(init, key, us, "lamS", 0.05))
+            mu = nlp.var(f"{nm}muS", G.shape[0], len(single), 0.0, INF, _init(init, key, us, "muS", 0.05))
+            parts.append(("S", static_block(A, b, G, g, poses[:, single], lam, mu)))
+        for end, (dist, eq, nrm) in parts:
+            nlp.subject_to(eq, name=f"{nm}eq{end}")
+            if end != "B":  # B shares A's lambda
+                nlp.subject_to(nrm, -INF, 1.0, name=f"{nm}nrm{end}")
+            if d_min is None:
+                dists.append(ca.vec(dist))
+            else:
+                nlp.subject_to(dist, d_min, INF, name=f"{nm}dist{end}")
     return dists
 
 
-def static_duals_from(sol: Solution, prefix: str, points: Points) -> StaticDuals:
-    out = StaticDuals({k: list(c) for k, c in points.items() if c})
+STATIC_SUFFIXES = ("lamI", "muA", "muB", "lamS", "muS")
+PAIR_SUFFIXES = ("lijA", "ljiA", "lijB", "ljiB", "sI", "lijS", "ljiS", "sS")
+
+
+def duals_from(sol: Solution, prefix: str, points: Points, kind: str = "static") -> Duals:
+    """The dual values of ``points``' blocks in a solution (kind "static" or "pair")."""
+    out = Duals({k: list(c) for k, c in points.items() if c})
+    sfx = STATIC_SUFFIXES if kind == "static" else PAIR_SUFFIXES
     for k in out.points:
-        out.lam[k] = sol.values[f"{prefix}obs{block_name(k)}lam"]
-        out.mu[k] = sol.values[f"{prefix}obs{block_name(k)}mu"]
+        nm = f"{prefix}obs{block_name(k)}" if kind == "static" else f"p{block_name(k)}"
+        out.vals[k] = {x: sol.values[nm + x] for x in sfx if nm + x in sol.values}
     return out
+
+
+def static_duals_from(sol: Solution, prefix: str, points: Points) -> Duals:
+    return duals_from(sol, prefix, points, "static")
 
 
 def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, config: OptConfig) -> Problem:
@@ -211,47 +258,46 @@ def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, conf
 PairKey = tuple[int, int, int]  # (i, j, tag), i < j
 
 
-@dataclass
-class PairDuals:
-    points: Points
-    lij: dict[PairKey, np.ndarray] = field(default_factory=dict)
-    lji: dict[PairKey, np.ndarray] = field(default_factory=dict)
-    s: dict[PairKey, np.ndarray] = field(default_factory=dict)
-
-
 def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: float | None,
-                  init: PairDuals | None = None) -> list:
+                  init: Duals | None = None) -> list:
     """Car-car blocks. ``pose_at(i, us)`` gives car i's states at element coordinates us (symbolic or
-    numeric), held at its final state after its horizon."""
+    numeric), held at its final state after its horizon. Intervals share the hyperplane direction s between
+    their two ends, each end has its own lambda_ij, lambda_ji."""
     G, g = body_hrep(scenario.vehicle)
+    m = G.shape[0]
     dists = []
     for pk, us in points.items():
         if not us:
             continue
         i, j = pk[0], pk[1]
         key = f"p{block_name(pk)}"
-        ok = init is not None and pk in init.lij and list(init.points.get(pk, [])) == list(us)
-        lij = nlp.var(f"{key}lij", G.shape[0], len(us), 0.0, INF, init.lij[pk] if ok else 0.05)
-        lji = nlp.var(f"{key}lji", G.shape[0], len(us), 0.0, INF, init.lji[pk] if ok else 0.05)
-        s = nlp.var(f"{key}s", 2, len(us), -1.0, 1.0, init.s[pk] if ok else 0.0)
-        dist, eq, nrm = pair_block(G, g, pose_at(i, us)[:3, :], pose_at(j, us)[:3, :], lij, lji, s)
-        nlp.subject_to(eq, name=f"{key}eq")
-        nlp.subject_to(nrm, -INF, 1.0, name=f"{key}nrm")
-        if d_min is None:
-            dists.append(ca.vec(dist))
-        else:
-            nlp.subject_to(dist, d_min, INF, name=f"{key}dist")
+        ia, ib, single = intervals(list(us))
+        zi, zj = pose_at(i, us)[:3, :], pose_at(j, us)[:3, :]
+        parts = []
+        if ia:
+            s = nlp.var(f"{key}sI", 2, len(ia), -1.0, 1.0, _init(init, pk, us, "sI", 0.0))
+            for end, idx in (("A", ia), ("B", ib)):
+                lij = nlp.var(f"{key}lij{end}", m, len(idx), 0.0, INF, _init(init, pk, us, f"lij{end}", 0.05))
+                lji = nlp.var(f"{key}lji{end}", m, len(idx), 0.0, INF, _init(init, pk, us, f"lji{end}", 0.05))
+                parts.append((end, pair_block(G, g, zi[:, idx], zj[:, idx], lij, lji, s)))
+        if single:
+            s = nlp.var(f"{key}sS", 2, len(single), -1.0, 1.0, _init(init, pk, us, "sS", 0.0))
+            lij = nlp.var(f"{key}lijS", m, len(single), 0.0, INF, _init(init, pk, us, "lijS", 0.05))
+            lji = nlp.var(f"{key}ljiS", m, len(single), 0.0, INF, _init(init, pk, us, "ljiS", 0.05))
+            parts.append(("S", pair_block(G, g, zi[:, single], zj[:, single], lij, lji, s)))
+        for end, (dist, eq, nrm) in parts:
+            nlp.subject_to(eq, name=f"{key}eq{end}")
+            if end != "B":  # B shares A's s
+                nlp.subject_to(nrm, -INF, 1.0, name=f"{key}nrm{end}")
+            if d_min is None:
+                dists.append(ca.vec(dist))
+            else:
+                nlp.subject_to(dist, d_min, INF, name=f"{key}dist{end}")
     return dists
 
 
-def pair_duals_from(sol: Solution, points: Points) -> PairDuals:
-    out = PairDuals({k: list(c) for k, c in points.items() if c})
-    for pk in out.points:
-        key = f"p{block_name(pk)}"
-        out.lij[pk] = sol.values[f"{key}lij"]
-        out.lji[pk] = sol.values[f"{key}lji"]
-        out.s[pk] = sol.values[f"{key}s"]
-    return out
+def pair_duals_from(sol: Solution, points: Points) -> Duals:
+    return duals_from(sol, "", points, "pair")
 
 
 def build_pair_dual_ws(scenario: Scenario, Zs: dict[int, np.ndarray], points: Points,
