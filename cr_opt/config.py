@@ -70,7 +70,7 @@ class OptConfig:
     final_heading_fixed: bool = False
     linear_solver: str = "mumps"
     mu_strategy: str = "adaptive"
-    tol: float = 1e-3
+    tol: float = 1e-2  # the authors' value; 4-car joint 132 it against 254 at 1e-3, same verification
     constr_viol_tol: float = 1e-4
     max_iter: int = 1000
     pair_margin: float | None = 1.5

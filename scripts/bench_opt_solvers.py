@@ -21,6 +21,7 @@ DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 VARIANTS = {
     "mumps adaptive": {},
     "mumps monotone": {"mu_strategy": "monotone"},
+    "mumps adaptive, tol 1e-3": {"tol": 1e-3},
     "mumps adaptive, MUMPS scaling on": {"ipopt": {"mumps_scaling": 77, "mumps_permuting_scaling": 7}},
     "spral adaptive": {"linear_solver": "spral"},
     "spral monotone": {"linear_solver": "spral", "mu_strategy": "monotone"},

@@ -13,7 +13,7 @@ final_heading_tol: 0.3141592653589793   # rad, pi/10
 final_heading_fixed: false  # authors' final condition only: fix the goal heading
 linear_solver: mumps      # mumps | spral
 mu_strategy: adaptive     # adaptive | monotone
-tol: 0.001
+tol: 0.01                 # IPOPT tol (the authors'); constr_viol_tol stays tight for d_min
 constr_viol_tol: 0.0001
 max_iter: 1000
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
