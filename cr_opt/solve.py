@@ -2,9 +2,15 @@
 
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar), 3 H-OBCA duals, 4 OBCA OCP (per car),
 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations).
-A stage that fails is recorded and the next stage still starts from its iterate; the result then carries
-``status = "failed:<first failed stage>"`` unless the joint stage recovers, and ``trajectories`` holds the
-last stage that every car passed.
+A stage that fails is recorded and the next stage still starts from its iterate. ``status`` is "solved"
+when the joint solve converged and its exact check is clean (so a failed guided stage that the joint stage
+recovers from, which happens when a grid step needs more than Ts_bar, still gives "solved"), else
+"failed:<first failed stage>". ``trajectories`` holds the joint stage's when it converged, else the last
+stage that every car passed (the Bezier guess at worst). Nothing here raises for a solver failure.
+
+Stage records: name (bezier, guided, hobca_dual, obca, joint_dual, joint), vehicle (single-car stages),
+IPOPT status, iterations, solve seconds, objective; ``extra`` has build_seconds (nlpsol creation),
+variables, constraints, max_violation, and for joint rounds the point counts and the exact clearances.
 """
 
 from __future__ import annotations
@@ -86,15 +92,17 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     h_bar = config.Ts_bar / config.elements_per_step
 
     def record(name: str, sol: Solution, vehicle: int | None, **extra) -> None:
-        rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations, seconds=sol.seconds,
+        rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations,
+                          seconds=sol.seconds + sol.build_seconds,
                           objective=None if not np.isfinite(sol.objective) else sol.objective,
                           vehicle=vehicle, success=sol.success,
-                          extra={"build_seconds": sol.build_seconds, "variables": sol.size[0],
-                                 "constraints": sol.size[1], "max_violation": sol.max_violation, **extra})
+                          extra={"solve_seconds": sol.seconds, "build_seconds": sol.build_seconds,
+                                 "variables": sol.size[0], "constraints": sol.size[1],
+                                 "max_violation": sol.max_violation, **extra})
         records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
-        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {sol.seconds:.2f} s "
-            f"(build {sol.build_seconds:.2f} s, {sol.size[0]} vars)")
+        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {rec.seconds:.2f} s "
+            f"(IPOPT {sol.seconds:.2f} s, {sol.size[0]} variables)")
         if not sol.success and name not in failed:
             failed.append(name)
 

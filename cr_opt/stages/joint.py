@@ -2,8 +2,10 @@
 
 Every car uses the same element length h = Ts / E and degree, so element coordinate u = t / h is the same
 instant for every car. Car-car and static blocks sit at points u: collocation columns, or (added by the
-exact check) between them, where the state is the collocation polynomial, linear in the columns. After its
-horizon a ``stay`` car is held at its final state, which is a decision variable; a ``leave`` car is gone.
+exact check) between them, where the state is the collocation polynomial, linear in the columns.
+Consecutive points form intervals with one separating direction (``cr_opt.stages.obca.intervals``). After
+its horizon a ``stay`` car is held at its final state, which is a decision variable; a ``leave`` car is
+gone.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ def _full(value, shape: tuple[int, int]) -> np.ndarray:
 class NLP:
     def __init__(self, name: str):
         self.name = name
+        self._t0 = time.perf_counter()  # build_seconds counts the modelling as well as nlpsol
         self._x: list = []
         self._lbx: list[np.ndarray] = []
         self._ubx: list[np.ndarray] = []
@@ -87,7 +88,7 @@ class NLP:
         prob = Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
                        cat(self._lbg), cat(self._ubg), dict(self.gblocks))
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
-        prob.build_seconds = time.perf_counter() - t0
+        prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
 
 
@@ -119,7 +120,7 @@ class Problem:
     lbg: np.ndarray
     ubg: np.ndarray
     gblocks: dict[str, tuple[int, int]] = field(default_factory=dict)
-    build_seconds: float = 0.0  # nlpsol creation (the symbolic derivatives), not counting the modelling
+    build_seconds: float = 0.0  # modelling and nlpsol creation (the symbolic derivatives)
     lam_x0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
 
