@@ -159,3 +159,23 @@ def test_pair_extent_follows_stay_and_leave():
     assert pair_extent(stay, leave, 10, 20) == 20  # a parked car stays an obstacle for the other
     assert pair_extent(leave, stay, 10, 20) == 10  # the other has left before this one ends
     assert pair_extent(stay, stay, 10, 20) == 20
+
+
+def test_exact_check_finds_a_planted_overlap_and_adds_tagged_points():
+    from cr_opt.stages.joint import dense_check
+    s = load_strategies(DATA / "opt_2v_pass.json")
+    guides = {i: car_guide(s.scenario, s.states[i], i, CFG) for i in (0, 1)}
+    Z = {i: bezier_states(s.scenario, guides[i], CFG) for i in (0, 1)}
+    N = guides[0].K * CFG.elements_per_step
+    U = {i: np.zeros((2, N)) for i in (0, 1)}
+    static = {i: {} for i in (0, 1)}
+    clean = dense_check(s.scenario, guides, Z, U, CFG.Ts_bar, CFG, {}, static, tag=7)
+    assert not clean.new_pairs and clean.min_pair > 0.5  # they pass each other in two lanes
+    Z[1] = Z[0].copy()
+    Z[1][1] += 1.0  # car 1 drives 1 m beside car 0: the 1.8 m wide bodies overlap
+    chk = dense_check(s.scenario, guides, Z, U, CFG.Ts_bar, CFG, {}, static, tag=7)
+    assert chk.min_pair < 0 and not chk.clean
+    (key, us), = chk.new_pairs.items()
+    assert key == (0, 1, 7) and len(us) > N  # columns, midpoints and a fine grid of the violated elements
+    again = dense_check(s.scenario, guides, Z, U, CFG.Ts_bar, CFG, chk.new_pairs, static, tag=8)
+    assert set(again.new_pairs.get((0, 1, 8), [])).isdisjoint(us)  # existing points are not added twice
