@@ -330,6 +330,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
         if buf is not None and buf["data"] is not None:
             rb.extend(buf["data"])
             rb._writer._cursor = buf["cursor"]
+        if per is not None and resume_ckpt.get("priorities") is not None:
+            per.load_state_dict(resume_ckpt["priorities"])
         stats.load_state_dict(resume_ckpt["stats"])
         history = resume_ckpt.get("history", [])
         best = resume_ckpt.get("best", best)
@@ -366,6 +368,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
                 "counters": {"frames": frames, "agent_steps": agent_steps, "updates": updates, "batches": n_batches,
                              "evals": n_evals, "update_credit": update_credit,
                              "elapsed": elapsed_before + time.time() - t_start},
+                "priorities": per.state_dict() if per is not None else None,
                 "stats": stats.state_dict(), "history": history, "best": best,
                 "updater_steps": getattr(updater, "_steps", 0),
                 "rng": {"torch": torch.get_rng_state()}}

@@ -88,6 +88,26 @@ def run_one(n: int, out: Path, seed: int, timeout: float, extra: list[str]) -> d
     return row
 
 
+def compare_backends(out: Path, frames: int, scenario: str, copies: list[int], extra: list[str]) -> str:
+    """Same preset, same frame budget, no early stop: training throughput of each env backend."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "RL_WARNINGS": "False"}
+    lines = [f"backend comparison on {scenario}, {frames} env frames each (default preset, no early stop)",
+             "| backend | copies | wall-clock s | train-loop s | env frames/s |", "|---|---|---|---|---|"]
+    for backend, n in [("batched", c) for c in copies] + [("pettingzoo", 8)]:
+        run_dir = out / f"backend_{backend}_{n}"
+        cmd = [sys.executable, "-m", "cr_torchrl.train", f"scenario={scenario}", f"env={backend}",
+               f"env.num_envs={n}", f"collector.total_frames={frames}", "train.stop_on_solve=false",
+               f"collector.frames_per_batch={max(8 * n, 64)}", "train.checkpoint_interval=0",
+               "logger.progress=none", f"hydra.run.dir={run_dir}", *extra]
+        t0 = time.time()
+        subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+        wall = time.time() - t0
+        res = json.loads((run_dir / "result.json").read_text())
+        lines.append(f"| {backend} | {n} | {wall:.0f} | {res['wall_s']:.0f} | {res['frames'] / res['wall_s']:.0f} |")
+        print(lines[-1], flush=True)
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cars", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -95,10 +115,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="default: outputs/bench_train/<time>")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per training process")
     ap.add_argument("--planner-budget", type=float, default=60.0)
+    ap.add_argument("--compare-backends", type=int, default=0, metavar="FRAMES",
+                    help="instead: train each env backend for FRAMES env frames and print the throughput")
     ap.add_argument("extra", nargs="*", help="cr-train overrides (after --)")
     args = ap.parse_args(argv)
     out = args.out or REPO / "outputs" / "bench_train" / time.strftime("%Y-%m-%d_%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)
+    if args.compare_backends:
+        table = compare_backends(out, args.compare_backends, f"parking_{args.cars[-1]}v", [8, 128], args.extra)
+        print("\n" + table)
+        (out / "backends.md").write_text(table + "\n")
+        return 0
     rows = []
     for n in args.cars:
         row = run_one(n, out, args.seed, args.timeout, args.extra)

@@ -44,6 +44,25 @@ def test_smoke_each_backend(tmp_path, backend):
     assert json.loads((tmp_path / "result.json").read_text())["frames"] == res["frames"]
 
 
+def test_paper_preset_smoke(tmp_path):
+    cfg = cfg_of("preset=paper", "scenario=parking_1v", "env.num_envs=4", "collector.frames_per_batch=32",
+                 "collector.total_frames=128", "train.eval_interval=64", "env.eval_max_steps=20",
+                 "logger.backend=none", "logger.progress=none", "train.checkpoint_interval=0")
+    res = train(cfg, tmp_path)
+    assert res["frames"] >= 128 and res["preset"] == "paper"
+    assert torch.load(tmp_path / "policy.pt", weights_only=False)["in_shape"] == [3, 140, 140]
+
+
+def test_same_seed_same_policy(tmp_path):
+    cfg = cfg_of(*TINY, "seed=3", "logger.backend=none")
+    a = train(cfg, tmp_path / "a")
+    b = train(cfg, tmp_path / "b")
+    pa = torch.load(tmp_path / "a" / "policy.pt", weights_only=False)["state_dict"]
+    pb = torch.load(tmp_path / "b" / "policy.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+    assert a["final"] == {**b["final"], "wall": a["final"]["wall"]}
+
+
 def test_config_groups_and_schema():
     cfg = cfg_of("preset=paper")
     assert cfg.model.name == "nature" and cfg.env.pixels_per_cell == 10 and cfg.optim.lr == 5e-3
