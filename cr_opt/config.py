@@ -30,7 +30,10 @@ class OptConfig:
 
     Discretisation: Radau collocation of ``degree`` on ``elements_per_step`` finite elements per RL step;
     ``Ts_bar`` is the fixed RL-step duration of the single-car stages and the initial guess of the shared
-    ``Ts`` of the joint stage, which is bounded to ``Ts_bounds``.
+    ``Ts`` of the joint stage, which is bounded to ``Ts_bounds``. A car whose guided stage fails at Ts_bar
+    (a grid step it cannot drive in Ts_bar, e.g. a diagonal move out of a slot) is retried with Ts_bar
+    times each ``guided_retry`` factor; its single-car stages then keep that step time, and the joint
+    stage starts from the longest such step time with every car's warm start rescaled to it.
 
     Cost ``"paper"``: the stage cost c = delta^2 + v^2 omega^2 + a^2 + 1 integrated over each car's horizon.
     The paper writes the first term as "psi^2"; it is the steering angle delta^2 (the authors' code
@@ -59,6 +62,7 @@ class OptConfig:
     elements_per_step: int = 5
     Ts_bar: float = 3.0
     Ts_bounds: tuple[float, float] = (0.5, 10.0)
+    guided_retry: tuple[float, ...] = (1.5, 2.0)  # Ts_bar factors (within Ts_bounds) for a failed guided car
     shrink: float = 0.5
     d_min: float = 0.05
     clearance_margin: float = 0.01  # the NLPs ask d_min + this at their points: room for dips between them
@@ -75,6 +79,7 @@ class OptConfig:
     max_iter: int = 1000
     pair_margin: float | None = 1.5
     active_set: bool = True
+    joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
     active_set_rounds: int = 5
     obstacle_margin: float | None = 1.0
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
@@ -134,6 +139,11 @@ class OptConfig:
         self.Ts_bounds = (float(b[0]), float(b[1]))
         if not self.Ts_bounds[0] <= self.Ts_bar <= self.Ts_bounds[1]:
             raise OptConfigError("Ts_bar", f"{self.Ts_bar} is outside Ts_bounds {list(self.Ts_bounds)}")
+        r = self.guided_retry
+        if (not isinstance(r, (list, tuple))
+                or not all(isinstance(q, (int, float)) and not isinstance(q, bool) and q > 0 for q in r)):
+            raise OptConfigError("guided_retry", f"expected a list of positive factors, got {r!r}")
+        self.guided_retry = tuple(float(q) for q in r)
         choice("cost", COSTS)
         choice("final", FINALS)
         choice("linear_solver", LINEAR_SOLVERS)
@@ -142,6 +152,7 @@ class OptConfig:
             raise OptConfigError("ipopt", f"expected a mapping of IPOPT option names to values, got {self.ipopt!r}")
         flag("final_heading_fixed")
         flag("active_set")
+        flag("joint_multipliers")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> OptConfig:
@@ -161,8 +172,9 @@ class OptConfig:
             if k not in known:
                 raise OptConfigError(str(k), f"unknown option; known options are {sorted(known)}")
         kw = dict(data)
-        if "Ts_bounds" in kw and isinstance(kw["Ts_bounds"], list):
-            kw["Ts_bounds"] = tuple(kw["Ts_bounds"])
+        for k in ("Ts_bounds", "guided_retry"):
+            if isinstance(kw.get(k), list):
+                kw[k] = tuple(kw[k])
         for k in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "shrink", "final_heading_tol"):
             if isinstance(kw.get(k), int) and not isinstance(kw.get(k), bool):
                 kw[k] = float(kw[k])
@@ -171,6 +183,7 @@ class OptConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["Ts_bounds"] = list(self.Ts_bounds)
+        d["guided_retry"] = list(self.guided_retry)
         return d
 
     def ipopt_options(self) -> dict[str, Any]:

@@ -16,6 +16,7 @@ variables, constraints, max_violation, and for joint rounds the point counts and
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -89,7 +90,6 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     records: list[StageRecord] = []
     progressive: dict[str, dict[int, CarTrajectory]] = {}
     failed: list[str] = []
-    h_bar = config.Ts_bar / config.elements_per_step
 
     def record(name: str, sol: Solution, vehicle: int | None, **extra) -> None:
         rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations,
@@ -107,30 +107,44 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
             failed.append(name)
 
     # 1. Bezier guess
-    Zb = {}
     progressive["bezier"] = {}
     for i in ids:
-        Zb[i] = bezier_states(scenario, guides[i], config)
         progressive["bezier"][i] = _bezier_trajectory(scenario, guides[i], config)
         records.append(StageRecord("bezier", "ok", vehicle=i))
         say(f"stage bezier car {i}: ok")
     best = ("bezier", {i: progressive["bezier"][i] for i in ids}, config.Ts_bar)
 
-    def single_stage(name: str, build) -> tuple[dict, dict, dict, bool]:
+    car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
+
+    def single_stage(name: str, build, retry=None) -> tuple[dict, dict, dict, bool]:
         Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
         for i in ids:
-            sol = build(i).solve()
+            sol = build(i, car_cfg[i]).solve()
             record(name, sol, i)
+            tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]]
+            for factor in tries if not sol.success else ():
+                cfg = replace(config, Ts_bar=config.Ts_bar * factor)
+                sol2 = build(i, cfg).solve()
+                record(name, sol2, i, Ts=cfg.Ts_bar, retry=True)
+                if sol2.success or factor == tries[-1]:
+                    sol, car_cfg[i] = sol2, cfg
+                if sol2.success:
+                    break
             Z[i], U[i], sols[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"], sol
             ok &= sol.success
-            progressive[name][i] = resample(i, Z[i], U[i], h_bar, config)
+            progressive[name][i] = resample(i, Z[i], U[i], car_cfg[i].Ts_bar / config.elements_per_step, config)
         return Z, U, sols, ok
 
-    # 2. strategy-guided, per car, fixed Ts
-    Zg, Ug, _, ok = single_stage("guided", lambda i: build_guided(scenario, guides[i], config, Zb[i]))
+    def stage_Ts() -> float:
+        return max(c.Ts_bar for c in car_cfg.values())
+
+    # 2. strategy-guided, per car, fixed Ts (retried with longer steps where it fails)
+    Zg, Ug, _, ok = single_stage(
+        "guided", lambda i, cfg: build_guided(scenario, guides[i], cfg, bezier_states(scenario, guides[i], cfg)),
+        config.guided_retry)
     if ok:
-        best = ("guided", progressive["guided"], config.Ts_bar)
+        best = ("guided", progressive["guided"], stage_Ts())
 
     # 3. H-OBCA duals against the static obstacles
     static_pts: dict[int, Points] = {}
@@ -140,10 +154,10 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i)
 
     # 4. OBCA, per car; its optimal duals warm-start the joint stage
-    Zo, Uo, sols, ok = single_stage("obca", lambda i: build_obca(scenario, guides[i], config, Zg[i], Ug[i],
-                                                                 static_pts[i], static_duals[i]))
+    Zo, Uo, sols, ok = single_stage("obca", lambda i, cfg: build_obca(scenario, guides[i], cfg, Zg[i], Ug[i],
+                                                                      static_pts[i], static_duals[i]))
     if ok:
-        best = ("obca", progressive["obca"], config.Ts_bar)
+        best = ("obca", progressive["obca"], stage_Ts())
     for i in ids:
         static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
@@ -165,12 +179,21 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
 
     # 6. joint, with the exact check and re-solve; later rounds add blocks and start from the last round's
     # primal-dual solution
-    init = JointInit(Zo, Uo, static_duals, pair_duals, config.Ts_bar)
+    Ts0 = stage_Ts()
+    Zj, Uj = {}, {}
+    for i in ids:  # the same path in element units, driven at the joint stage's initial Ts
+        r = car_cfg[i].Ts_bar / Ts0
+        Zj[i], Uj[i] = Zo[i].copy(), Uo[i].copy()
+        Zj[i][3] *= r
+        Uj[i][0] *= r * r
+        Uj[i][1] *= r
+    init = JointInit(Zj, Uj, static_duals, pair_duals, Ts0)
     Ts = None
     joint_ok = joint_solved = False
     warm = None
     for rnd in range(config.active_set_rounds + 1):
-        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm)
+        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm,
+                           list(sols.values()) if rnd == 0 and config.joint_multipliers else None)
         sol = prob.solve()
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())

@@ -3,6 +3,7 @@ degree: 5                 # Radau collocation degree
 elements_per_step: 5      # finite elements per RL step
 Ts_bar: 3.0               # s, fixed RL-step duration of the single-car stages; joint-stage initial guess
 Ts_bounds: [0.5, 10.0]    # s, bounds on the shared Ts of the joint stage
+guided_retry: [1.5, 2.0]  # Ts_bar factors to retry a car whose guided stage fails ([] = never)
 shrink: 0.5               # m, inward shrink of the strategy-guided squares
 d_min: 0.05               # m, minimum clearance
 clearance_margin: 0.01    # m, the NLPs ask d_min + this at their points (room for dips between them)
@@ -19,6 +20,7 @@ max_iter: 1000
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
+joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obstacle_margin: 1.0      # m, static blocks only where the warm start is closer; null = all
 refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check

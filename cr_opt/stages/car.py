@@ -72,7 +72,7 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
             lb[0, f], ub[0, f] = _intersect((lb[0, f], ub[0, f]), (box[0], box[1]))
             lb[1, f], ub[1, f] = _intersect((lb[1, f], ub[1, f]), (box[2], box[3]))
             if config.final == "paper":
-                tol = config.final_heading_tol
+                tol = config.final_heading_tol - 1e-6  # strictly inside: a check at the bound must not flip
                 lb[2, f], ub[2, f] = guide.goal_psi - tol, guide.goal_psi + tol
             elif config.final_heading_fixed:
                 lb[2, f] = ub[2, f] = guide.goal_psi

@@ -109,10 +109,11 @@ class JointInit:
 
 def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConfig,
                 static_points: dict[int, Points], pair_points: Points, init: JointInit,
-                warm: Solution | None = None) -> Problem:
+                warm: Solution | None = None, multipliers: list[Solution] | None = None) -> Problem:
     """Stage 6: every car, a shared Ts (one RL step) in Ts_bounds, static OBCA per car, car-car OBCA at
     ``pair_points``; each car starts from its own warm start. With ``warm`` (the previous round's solution)
-    every block it shares with this problem starts from its values and multipliers."""
+    every block it shares with this problem starts from its values and multipliers; ``multipliers`` (the
+    single-car OBCA solutions) give only multipliers, for the blocks they share."""
     nlp = NLP("joint")
     Ts = nlp.var("Ts", 1, 1, config.Ts_bounds[0], config.Ts_bounds[1], init.Ts)
     h = Ts / config.elements_per_step
@@ -124,12 +125,14 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
                         static_points[i], config.d_min + config.clearance_margin, init.static.get(i))
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
                   config.d_min + config.clearance_margin, init.pairs)
-    prob = nlp.build(config, warm=warm is not None)
+    prob = nlp.build(config, warm=warm is not None or bool(multipliers))
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])
         prob.set_initial(f"c{i}U", init.U[i])
     if warm is not None:
         prob.warm_start(warm)
+    for sol in multipliers or ():
+        prob.warm_start(sol, primal=False)
     return prob
 
 
