@@ -121,7 +121,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         progressive[name] = {}
         for i in ids:
             sol = build(i, car_cfg[i]).solve()
-            record(name, sol, i)
+            record(name, sol, i, Ts=car_cfg[i].Ts_bar)
             tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]]
             for factor in tries if not sol.success else ():
                 cfg = replace(config, Ts_bar=config.Ts_bar * factor)

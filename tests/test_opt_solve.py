@@ -129,3 +129,19 @@ def test_two_cars_pruned_pairs_with_the_exact_check_match_all_pairs():
     for i in (0, 1):
         assert _clearance_static(sc, tr[i], stride=2) >= d_min - 1e-3
     assert tr[1].t[-1] == pytest.approx(pruned.Ts * 5) and tr[0].t[-1] == pytest.approx(pruned.Ts * 12)
+
+
+def test_a_step_too_long_for_ts_bar_is_retried_with_a_longer_step():
+    # backing diagonally out of the slot cannot be driven in Ts_bar = 3 s under the shrunk squares
+    s = load_strategies(DATA / "opt_1v_diagonal.json")
+    r = solve(s, OptConfig())
+    guided = [rec for rec in r.stages if rec.name == "guided"]
+    assert not guided[0].success and guided[0].extra["Ts"] == 3.0
+    assert guided[1].success and guided[1].extra["Ts"] == 4.5 and guided[1].extra["retry"]
+    obca = next(rec for rec in r.stages if rec.name == "obca")
+    assert obca.success and obca.extra["Ts"] == 4.5
+    assert r.status == "solved" and r.Ts > 3.0  # the failure was recovered
+    tr = r.trajectories[0]
+    assert tr.t[-1] == pytest.approx(r.Ts * s.horizon(0))
+    assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
+    assert r.progressive["guided"][0].t[-1] == pytest.approx(4.5 * s.horizon(0))
