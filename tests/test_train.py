@@ -150,9 +150,18 @@ def test_submitit_slurm_config_composes():
 
 
 def test_learns_parking_1v(tmp_path):
-    """The default preset on one car: the greedy rollout must arrive (deterministic: fixed seed)."""
+    """The default preset on one car, evaluated often and with a shorter epsilon decay: the greedy rollout
+    must arrive with no collision (fixed seed; it solves at about 29k frames, 20 s, on this machine), and
+    cr-rollout writes a complete strategies file from the run directory."""
+    from cr_opt.strategies import load_strategies
+    from cr_torchrl.rollout import main as rollout_main
+
     cfg = cfg_of("scenario=parking_1v", "logger.progress=none", "logger.eval_image=false",
-                 "train.checkpoint_interval=0", "collector.total_frames=120000")
+                 "train.checkpoint_interval=0", "train.eval_interval=4096", "exploration.decay_frames=30000",
+                 "collector.total_frames=80000")
     res = train(cfg, tmp_path)
     assert res["solved"], res
     assert res["final"]["arrived"] == 1 and res["final"]["collisions"] == 0
+    assert rollout_main([str(tmp_path), "-o", str(tmp_path / "s.json")]) == 0
+    st = load_strategies(tmp_path / "s.json")
+    assert st.complete and st.makespan == res["final"]["makespan"] and st.source["kind"] == "dqn"
