@@ -245,6 +245,7 @@ class Progress:
 # ------------------------------------------------------------------------------------------------------
 def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None) -> dict[str, Any]:
     """Train under ``cfg`` writing into ``run_dir``; returns the result summary (also result.json)."""
+    from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
     from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
     from torchrl.data.replay_buffers import RandomSampler
@@ -280,8 +281,6 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     net = build_qnet(cfg.model, obs_shape, ppc=int(cfg.env.pixels_per_cell))
     policy = q_policy(net, action_spec, masked=masked)
     explore = egreedy(action_spec, cfg.exploration.eps_start, masked=masked)
-    from tensordict.nn import TensorDictSequential
-
     explore_policy = TensorDictSequential(policy, explore)
 
     loss = DQNLoss(policy, delay_value=True, double_dqn=bool(cfg.loss.double_dqn), action_space=action_spec,
@@ -335,8 +334,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
         stats.load_state_dict(resume_ckpt["stats"])
         history = resume_ckpt.get("history", [])
         best = resume_ckpt.get("best", best)
-        if hasattr(updater, "_steps"):
-            updater._steps = resume_ckpt.get("updater_steps", 0)
+        if hasattr(updater, "counter"):  # HardUpdate: updates since the last copy
+            updater.counter = resume_ckpt.get("updater_counter", 0)
         torch.set_rng_state(resume_ckpt["rng"]["torch"])
 
     logger = None
@@ -370,7 +369,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
                              "elapsed": elapsed_before + time.time() - t_start},
                 "priorities": per.state_dict() if per is not None else None,
                 "stats": stats.state_dict(), "history": history, "best": best,
-                "updater_steps": getattr(updater, "_steps", 0),
+                "updater_counter": getattr(updater, "counter", 0),
                 "rng": {"torch": torch.get_rng_state()}}
         return atomic_torch_save(ckpt, checkpoint_path(run_dir))
 
