@@ -1,0 +1,81 @@
+"""Benchmark of cr_opt on parking_4v: per-stage wall time and iterations, total, verification;
+car-car pair pruning on (the default) and off (every pair at every point).
+
+    python scripts/bench_opt.py [strategies.json] [--no-all-pairs]
+
+Without a file, the strategies come from the grid planner (``cr-plan --scenario parking_4v`` defaults).
+Targets (issue 5, this 2-core machine): the whole 4-car solve under 20 s, the joint stage under 10 s, and
+verification passes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections import defaultdict
+
+from cr_opt.cli import input_period, run_verification
+from cr_opt.config import OptConfig
+from cr_opt.plots import source_stage
+from cr_opt.solve import solve
+from cr_opt.strategies import load_strategies
+
+
+def planner_strategies():
+    from cr_torchrl.planner import plan
+
+    r = plan("parking_4v")
+    print(f"strategies: cr-plan parking_4v, {r.summary()}")
+    return r.strategies
+
+
+def run(strategies, label: str, **overrides) -> dict:
+    config = OptConfig.from_dict(overrides)
+    t0 = time.perf_counter()
+    result = solve(strategies, config)
+    wall = time.perf_counter() - t0
+    stage = source_stage(result)
+    ver = run_verification(result.scenario, list(result.trajectories.values()), config.d_min, result.Ts,
+                           input_period(result, config, stage)) or {}
+    per = defaultdict(lambda: [0, 0, 0.0, 0, 0.0])  # solves, iterations, seconds, failures, IPOPT seconds
+    for r in result.stages:
+        p = per[r.name]
+        p[0] += 1
+        p[1] += r.iterations
+        p[2] += r.seconds
+        p[3] += 0 if r.success else 1
+        p[4] += float(r.extra.get("solve_seconds", r.seconds))
+    print(f"\n== {label}: status {result.status}, Ts {result.Ts:.3f} s, wall {wall:.1f} s")
+    print(f"  {'stage':<12}{'solves':>7}{'failed':>7}{'iter':>7}{'seconds':>9}{'IPOPT s':>9}")
+    for name, (n, it, sec, bad, ip) in per.items():
+        print(f"  {name:<12}{n:>7}{bad:>7}{it:>7}{sec:>9.2f}{ip:>9.2f}")
+    tot = [sum(p[k] for p in per.values()) for k in range(5)]
+    print(f"  {'total':<12}{tot[0]:>7}{tot[3]:>7}{tot[1]:>7}{tot[2]:>9.2f}{tot[4]:>9.2f}")
+    print("  (seconds = building the NLP + creating the solver + IPOPT; IPOPT s = IPOPT alone)")
+    print(f"  verification passed: {ver.get('passed')}  clearance static {ver.get('min_clearance_static')} m, "
+          f"vehicles {ver.get('min_clearance_vehicles')} m, drift {ver.get('max_drift')} m, "
+          f"bounds {ver.get('bounds_ok')}, goals {ver.get('goals_ok')}")
+    joint = per.get("joint", [0, 0, 0.0, 0, 0.0])
+    return {"label": label, "wall": wall, "joint": joint[2], "joint_ipopt": joint[4], "passed": bool(ver.get("passed")),
+            "Ts": result.Ts}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("strategies", nargs="?", help="a cr-strategies/1 file (default: plan parking_4v)")
+    ap.add_argument("--no-all-pairs", action="store_true", help="skip the slow all-pairs run")
+    args = ap.parse_args()
+    strategies = load_strategies(args.strategies) if args.strategies else planner_strategies()
+    rows = [run(strategies, "pruned pairs (default)")]
+    if not args.no_all_pairs:
+        rows.append(run(strategies, "all pairs", pair_margin=None))
+    print(f"\n{'variant':<26}{'wall s':>8}{'joint s':>9}{'(IPOPT)':>9}{'Ts':>8}  verified"
+          "   targets: wall < 20 s, joint < 10 s")
+    for r in rows:
+        ok = "yes" if r["wall"] < 20 and r["joint"] < 10 and r["passed"] else "no"
+        print(f"{r['label']:<26}{r['wall']:>8.1f}{r['joint']:>9.1f}{r['joint_ipopt']:>9.1f}{r['Ts']:>8.3f}  "
+              f"{str(r['passed']):<9}  within targets: {ok}")
+
+
+if __name__ == "__main__":
+    main()
