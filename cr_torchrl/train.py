@@ -17,8 +17,11 @@ Examples::
     cr-train -m reward.collision=-1000,-100 reward.stop=-10,-1 hydra/launcher=joblib
     cr-train resume=outputs/2026-01-01/12-00-00   # continue a run where it stopped
 
-Every output goes under the Hydra run directory: ``tb/`` (TensorBoard), ``checkpoints/last.pt``,
-``policy.pt`` (the small policy file ``cr-rollout`` reads), ``eval/`` (rollout strips), ``result.json``.
+Every output goes under the Hydra run directory (``hydra.run.dir``; Hydra 1.3 does not chdir): ``tb/``
+(TensorBoard: scalars, a greedy-rollout image per evaluation, hparams), ``checkpoints/last.pt`` (atomic),
+``policy.pt`` (the small policy file ``cr-rollout`` reads), ``train_config.yaml`` and ``result.json``.
+``resume=<run dir>`` continues in that run directory with its saved config; value overrides given with it
+(e.g. a larger ``collector.total_frames``) are applied on top.
 """
 
 from __future__ import annotations
