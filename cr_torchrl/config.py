@@ -13,11 +13,13 @@ evaluation, checkpoints) and top-level ``seed``, ``num_threads``, ``resume``, ``
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, fields, make_dataclass
+from typing import Any, get_type_hints
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
+
+from cr_torchrl.grid.rules import Rewards
 
 
 @dataclass
@@ -46,17 +48,15 @@ class EnvConfig:
     arrival: Any | None = None  # None: each car's on_arrival from the scenario; or leave/stay, or a list
 
 
-@dataclass
-class RewardConfig:
-    """The reward weights (cr_torchrl.grid.rules.Rewards); ``scale`` > 0 multiplies the total."""
+def _schema_of(cls: type, name: str) -> type:
+    """A plain (mutable) dataclass with the fields and defaults of ``cls``: the single source of truth for
+    the reward weights stays ``cr_torchrl.grid.rules.Rewards``."""
+    hints = get_type_hints(cls)
+    return make_dataclass(name, [(f.name, hints[f.name], field(default=f.default)) for f in fields(cls)])
 
-    collision: float = -1000.0
-    stop: float = -10.0
-    distance: float = -1.0
-    time: float = -1.0
-    goal: float = 10000.0
-    metric: str = "frobenius"
-    scale: float = 1.0
+
+RewardConfig = _schema_of(Rewards, "RewardConfig")
+RewardConfig.__doc__ = "The reward weights of cr_torchrl.grid.rules.Rewards; ``scale`` > 0 multiplies the total."
 
 
 @dataclass
@@ -180,11 +180,9 @@ def scenario_of(cfg: DictConfig):
 def env_options(cfg: DictConfig, eval: bool = False):
     """The EnvOptions of the composed config (eval: the evaluation step limit)."""
     from cr_torchrl.envs.options import EnvOptions
-    from cr_torchrl.grid.rules import Rewards
 
     r = cfg.reward
-    rewards = Rewards(collision=r.collision, stop=r.stop, distance=r.distance, time=r.time, goal=r.goal,
-                      metric=r.metric, scale=r.scale)
+    rewards = Rewards(**{f.name: r[f.name] for f in fields(Rewards)})
     arrival = cfg.env.arrival
     if arrival is not None and not isinstance(arrival, str):
         arrival = tuple(arrival)
