@@ -63,6 +63,27 @@ def bench_torchrl(env, seconds: float, batch: int) -> float:
     return timed(run, seconds)
 
 
+def bench_array_backends() -> None:
+    """Why the grid core is numpy: the same block of small elementwise ops in numpy and in torch."""
+    import timeit
+
+    print("array backend for the core: one block of 6 elementwise ops on [B, 4, 4] int arrays")
+    for B in (1, 256, 2401):
+        a = np.random.default_rng(0).integers(0, 9, (B, 4, 4))
+        b = np.random.default_rng(1).integers(0, 9, (B, 4, 4))
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+
+        def f_np(a=a, b=b):
+            return (np.where((a == b) | (a < b), a, b) * 2 + a).any(-1)
+
+        def f_t(ta=ta, tb=tb):
+            return (torch.where((ta == tb) | (ta < tb), ta, tb) * 2 + ta).any(-1)
+
+        n = timeit.timeit(f_np, number=2000) / 2000 * 1e6
+        t = timeit.timeit(f_t, number=2000) / 2000 * 1e6
+        print(f"  B={B:<5} numpy {n:7.1f} us   torch {t:7.1f} us   torch/numpy {t / n:4.1f}x")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="parking_4v")
@@ -70,8 +91,11 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     p.add_argument("--sizes", type=int, nargs="+", default=[64, 256], help="batched env sizes N")
+    p.add_argument("--backends", action="store_true", help="also time numpy against torch for the core's ops")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.backends:
+        bench_array_backends()
     _ = step_mdp  # imported for users reading this file: step_and_maybe_reset does the step_mdp
     print(f"scenario {args.scenario}, torch threads {args.threads}, {args.seconds:.0f} s per figure")
     print(f"{'env':<44}{'obs':>10}{'env-steps/s':>14}{'x wrapped':>11}")
