@@ -5,8 +5,9 @@ import copy
 import json
 
 import pytest
+from grid_helpers import small_scenario
 
-from cr_opt.scenario import Pose2, scenario_from_dict
+from cr_opt.scenario import Pose2
 from cr_opt.strategies import Strategies, write_strategies
 from cr_torchrl.planner import check_strategies, plan
 from cr_torchrl.planner.cli import main
@@ -20,14 +21,7 @@ def P(f, b):
 
 def strategies(rows, cars, paths, arrived=None):
     """cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])], paths = per car [(f, b), ...]."""
-    vehicles = []
-    for k, c in enumerate(cars):
-        v = {"id": k, "start": {"front": list(c[0]), "back": list(c[1])},
-             "goal": {"front": list(c[2]), "back": list(c[3])}}
-        if len(c) > 4:
-            v["on_arrival"] = c[4]
-        vehicles.append(v)
-    sc = scenario_from_dict({"name": "test", "map": rows, "vehicles": vehicles})
+    sc = small_scenario(rows, cars)
     states = {k: [P(*s) for s in path] for k, path in enumerate(paths)}
     arrived = arrived or {k: states[k][-1] == sc.vehicles[k].goal for k in states}
     return Strategies(scenario=sc, states=states, arrived=arrived, source={"kind": "manual"})

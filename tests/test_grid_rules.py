@@ -2,23 +2,17 @@
 
 import numpy as np
 import pytest
+from grid_helpers import small_scenario
 
-from cr_opt.scenario import load_scenario, scenario_from_dict
+from cr_opt.scenario import load_scenario
 from cr_torchrl.grid.rules import ACTION_NAMES, BL, BR, FL, FR, STOP, B, F, GridCore, Rewards, reverse_action
 
 R = Rewards()
 
 
 def make(rows, cars, **kw):
-    """A scenario dict: cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])]."""
-    vehicles = []
-    for k, c in enumerate(cars):
-        v = {"id": k, "start": {"front": list(c[0]), "back": list(c[1])},
-             "goal": {"front": list(c[2]), "back": list(c[3])}}
-        if len(c) > 4:
-            v["on_arrival"] = c[4]
-        vehicles.append(v)
-    return GridCore(scenario_from_dict({"map": rows, "vehicles": vehicles}), **kw)
+    """The rules on a small map: cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])]."""
+    return GridCore(small_scenario(rows, cars), **kw)
 
 
 def step(core, state, actions):

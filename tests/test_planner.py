@@ -8,8 +8,9 @@ import time
 
 import numpy as np
 import pytest
+from grid_helpers import small_scenario
 
-from cr_opt.scenario import load_scenario, scenario_from_dict
+from cr_opt.scenario import load_scenario
 from cr_opt.strategies import load_strategies
 from cr_torchrl.grid.rules import N_ACTIONS, GridCore
 from cr_torchrl.planner import check_strategies, plan
@@ -23,14 +24,7 @@ STRICT = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3}
 
 def scenario(rows, cars):
     """cars = [(start_front, start_back, goal_front, goal_back[, on_arrival])]."""
-    vehicles = []
-    for k, c in enumerate(cars):
-        v = {"id": k, "start": {"front": list(c[0]), "back": list(c[1])},
-             "goal": {"front": list(c[2]), "back": list(c[3])}}
-        if len(c) > 4:
-            v["on_arrival"] = c[4]
-        vehicles.append(v)
-    return scenario_from_dict({"name": "test", "map": rows, "vehicles": vehicles})
+    return small_scenario(rows, cars)
 
 
 @pytest.fixture(scope="session")
