@@ -119,7 +119,7 @@ def validate_strategies_dict(data: Any, source: str = "<dict>") -> Strategies:
         raise StrategiesError(source, "vehicles", "expected a list")
     ids = [v.id for v in scenario.vehicles]
     got = [v.get("id") if isinstance(v, dict) else None for v in vehicles]
-    if sorted(map(str, got)) != sorted(map(str, ids)):
+    if sorted(map(repr, got)) != sorted(map(repr, ids)):  # repr: "1" is not the id 1
         raise StrategiesError(source, "vehicles", f"car ids {got} do not match the scenario's {ids}",
                               "give one entry per car of the scenario")
     by_id = {v.id: v for v in scenario.vehicles}

@@ -214,15 +214,22 @@ def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Point
             lam = nlp.var(f"{nm}lamS", A.shape[0], len(single), 0.0, INF, _init(init, key, us, "lamS", 0.05))
             mu = nlp.var(f"{nm}muS", G.shape[0], len(single), 0.0, INF, _init(init, key, us, "muS", 0.05))
             parts.append(("S", static_block(A, b, G, g, poses[:, single], lam, mu)))
-        for end, (dist, eq, nrm) in parts:
-            nlp.subject_to(eq, name=f"{nm}eq{end}")
-            if end != "B":  # B shares A's lambda
-                nlp.subject_to(nrm, -INF, 1.0, name=f"{nm}nrm{end}")
-            if d_min is None:
-                dists.append(ca.vec(dist))
-            else:
-                nlp.subject_to(dist, d_min, INF, name=f"{nm}dist{end}")
+        _constrain(nlp, nm, parts, d_min, dists)
     return dists
+
+
+def _constrain(nlp: NLP, name: str, parts: list, d_min: float | None, dists: list) -> None:
+    """Add the (dist, eq, nrm) blocks of ``parts``: the equalities, the dual-norm bound (an interval's B end
+    shares its A end's direction, so it has none), and dist >= d_min, or collect dist when d_min is None
+    (the dual warm starts maximise it)."""
+    for end, (dist, eq, nrm) in parts:
+        nlp.subject_to(eq, name=f"{name}eq{end}")
+        if end != "B":
+            nlp.subject_to(nrm, -INF, 1.0, name=f"{name}nrm{end}")
+        if d_min is None:
+            dists.append(ca.vec(dist))
+        else:
+            nlp.subject_to(dist, d_min, INF, name=f"{name}dist{end}")
 
 
 STATIC_SUFFIXES = ("lamI", "muA", "muB", "lamS", "muS")
@@ -285,14 +292,7 @@ def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: 
             lij = nlp.var(f"{key}lijS", m, len(single), 0.0, INF, _init(init, pk, us, "lijS", 0.05))
             lji = nlp.var(f"{key}ljiS", m, len(single), 0.0, INF, _init(init, pk, us, "ljiS", 0.05))
             parts.append(("S", pair_block(G, g, zi[:, single], zj[:, single], lij, lji, s)))
-        for end, (dist, eq, nrm) in parts:
-            nlp.subject_to(eq, name=f"{key}eq{end}")
-            if end != "B":  # B shares A's s
-                nlp.subject_to(nrm, -INF, 1.0, name=f"{key}nrm{end}")
-            if d_min is None:
-                dists.append(ca.vec(dist))
-            else:
-                nlp.subject_to(dist, d_min, INF, name=f"{key}dist{end}")
+        _constrain(nlp, key, parts, d_min, dists)
     return dists
 
 

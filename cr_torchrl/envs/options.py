@@ -27,7 +27,7 @@ class EnvOptions:
         term's kind as ``distance="center"`` (a number for ``distance`` is its weight r_d)."""
         names = {f.name for f in fields(cls)}
         reward_names = {f.name for f in fields(Rewards)}
-        rewards = kw.pop("rewards", None) or kw.pop("reward", None) or Rewards()
+        rewards = kw.pop("rewards", None) or Rewards()
         if isinstance(rewards, dict):
             rewards = Rewards(**rewards)
         if isinstance(kw.get("distance"), str):  # the distance term's kind, not its weight
