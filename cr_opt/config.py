@@ -81,7 +81,7 @@ class OptConfig:
     active_set: bool = True
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
     active_set_rounds: int = 5
-    obstacle_margin: float | None = 1.0
+    obstacle_margin: float | None = 0.5  # 4-car joint on 8 strategy sets: 34 % less time than 1.0, all verified
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     print_level: int = 0
