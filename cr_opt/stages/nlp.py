@@ -80,6 +80,7 @@ class NLP:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                          "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
                          "ipopt.mu_init": 1e-4})
+        opts.update(_derivatives(x, self.f, self._g))
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
         def cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -90,6 +91,60 @@ class NLP:
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
         prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
+
+
+def _derivatives(x: ca.SX, f, blocks: list[ca.SX]) -> dict[str, ca.Function]:
+    """IPOPT's derivative functions (nlpsol's grad_f, jac_g and hess_lag options), built block by block.
+
+    CasADi's own derivatives of the whole problem colour the full Jacobian and Hessian and sweep the whole
+    expression graph once per colour. Here every constraint block is differentiated with respect to the
+    variables it holds only, and the pieces are scattered into place (the Hessian's overlapping entries
+    summed), so a sweep covers one block; the values are the same."""
+    n = x.numel()
+    index = {str(v): k for k, v in enumerate(ca.symvar(x))}
+    if len(index) != n or n == 0:  # names are unique by construction; if not, let casadi differentiate
+        return {}
+    p = ca.SX(0, 1)
+    lam_f = ca.SX.sym("lam_f")
+    lam_g = ca.SX.sym("lam_g", sum(b.numel() for b in blocks))
+    jac = []
+    hvals: list[ca.SX] = []  # Hessian terms of the upper triangle, with their (row, col)
+    hkeys: list[tuple[int, int]] = []
+
+    def add_upper(H: ca.SX, cols: list[int]) -> None:
+        rr, cc = H.sparsity().get_triplet()
+        keep = [q for q, (a, b) in enumerate(zip(rr, cc, strict=True)) if cols[a] <= cols[b]]
+        if keep:
+            hvals.append(H.nz[keep])
+            hkeys.extend((cols[rr[q]], cols[cc[q]]) for q in keep)
+
+    add_upper(lam_f * ca.hessian(f, x)[0], list(range(n)))
+    r = 0
+    for b in blocks:
+        k = b.numel()
+        v = ca.symvar(b)
+        if v:
+            cols = [index[str(e)] for e in v]
+            V = ca.vertcat(*v)
+            P = ca.DM(ca.Sparsity.triplet(len(v), n, list(range(len(v))), cols), 1.0)
+            jac.append(ca.mtimes(ca.jacobian(b, V), P))
+            add_upper(ca.hessian(ca.dot(lam_g[r:r + k], b), V)[0], cols)
+        else:
+            jac.append(ca.SX(k, n))
+        r += k
+    # entries that several blocks share are summed by one sparse 0/1 matrix product
+    unique = sorted(set(hkeys), key=lambda ij: (ij[1], ij[0]))  # column-major: the order of the nonzeros
+    slot = {ij: q for q, ij in enumerate(unique)}
+    S = ca.DM(ca.Sparsity.triplet(len(unique), len(hkeys), [slot[ij] for ij in hkeys], list(range(len(hkeys)))),
+              1.0)
+    sp = ca.Sparsity.triplet(n, n, [i for i, _ in unique], [j for _, j in unique])
+    H = ca.SX(sp, ca.mtimes(S, ca.vertcat(*hvals))) if unique else ca.SX(n, n)
+    J = ca.vertcat(*jac) if jac else ca.SX(0, n)
+    g = ca.vertcat(*blocks) if blocks else ca.SX(0, 1)
+    return {"grad_f": ca.Function("nlp_grad_f", [x, p], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
+            "jac_g": ca.Function("nlp_jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
+                                    ["triu_hess_gamma_x_x"])}
 
 
 @dataclass
