@@ -1,9 +1,13 @@
 """Benchmark of cr_opt on parking_4v: per-stage wall time and iterations, total, verification;
 car-car pair pruning on (the default) and off (every pair at every point).
 
-    python scripts/bench_opt.py [strategies.json] [--no-all-pairs]
+    python scripts/bench_opt.py [--scenarios parking_4v,parking_3v] [strategies.json ...] [--no-all-pairs]
 
-Without a file, the strategies come from the grid planner (``cr-plan --scenario parking_4v`` defaults).
+Without arguments, the strategies come from the grid planner (``cr-plan --scenario parking_4v``
+defaults); ``--scenarios`` plans these scenarios, and files (e.g. a trained policy's rollouts) are solved
+after them. Every set is solved with the defaults; the first also with all pairs. The joint stage's
+iteration count swings by 2-4x with small changes (even the rounding order of its derivatives), so judge
+a change on several sets, not on one.
 Targets (issue 5, this 2-core machine): the whole 4-car solve under 20 s, the joint stage under 10 s, and
 verification passes.
 """
@@ -21,11 +25,11 @@ from cr_opt.solve import solve
 from cr_opt.strategies import load_strategies
 
 
-def planner_strategies():
+def planner_strategies(scenario: str = "parking_4v"):
     from cr_torchrl.planner import plan
 
-    r = plan("parking_4v")
-    print(f"strategies: cr-plan parking_4v, {r.summary()}")
+    r = plan(scenario)
+    print(f"strategies: cr-plan {scenario}, {r.summary()}")
     return r.strategies
 
 
@@ -57,24 +61,31 @@ def run(strategies, label: str, **overrides) -> dict:
           f"bounds {ver.get('bounds_ok')}, goals {ver.get('goals_ok')}")
     joint = per.get("joint", [0, 0, 0.0, 0, 0.0])
     return {"label": label, "wall": wall, "joint": joint[2], "joint_ipopt": joint[4], "passed": bool(ver.get("passed")),
-            "Ts": result.Ts}
+            "Ts": result.Ts, "rounds": joint[0], "iterations": joint[1], "cars": len(result.scenario.vehicles)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("strategies", nargs="?", help="a cr-strategies/1 file (default: plan parking_4v)")
+    ap.add_argument("strategies", nargs="*", help="cr-strategies/1 files (default: plan parking_4v)")
+    ap.add_argument("--scenarios", default="", help="comma-separated scenarios to plan and solve as well")
     ap.add_argument("--no-all-pairs", action="store_true", help="skip the slow all-pairs run")
     args = ap.parse_args()
-    strategies = load_strategies(args.strategies) if args.strategies else planner_strategies()
-    rows = [run(strategies, "pruned pairs (default)")]
-    if not args.no_all_pairs:
-        rows.append(run(strategies, "all pairs", pair_margin=None))
-    print(f"\n{'variant':<26}{'wall s':>8}{'joint s':>9}{'(IPOPT)':>9}{'Ts':>8}  verified"
-          "   targets: wall < 20 s, joint < 10 s")
+    scenarios = list(filter(None, args.scenarios.split(","))) or ([] if args.strategies else ["parking_4v"])
+    sets = [(f"planner {sc}", planner_strategies(sc)) for sc in scenarios]
+    sets += [(f, load_strategies(f)) for f in args.strategies]
+    rows = []
+    for k, (name, strategies) in enumerate(sets):
+        rows.append(run(strategies, f"{name}: pruned pairs (default)"))
+        if k == 0 and not args.no_all_pairs:
+            rows.append(run(strategies, f"{name}: all pairs", pair_margin=None))
+    w = max(len(r["label"]) for r in rows) + 2
+    print(f"\n{'variant':<{w}}{'wall s':>8}{'joint s':>9}{'(IPOPT)':>9}{'rounds':>7}{'iter':>6}{'Ts':>8}  verified"
+          "   targets (4 cars): wall < 20 s, joint < 10 s")
     for r in rows:
         ok = "yes" if r["wall"] < 20 and r["joint"] < 10 and r["passed"] else "no"
-        print(f"{r['label']:<26}{r['wall']:>8.1f}{r['joint']:>9.1f}{r['joint_ipopt']:>9.1f}{r['Ts']:>8.3f}  "
-              f"{str(r['passed']):<9}  within targets: {ok}")
+        print(f"{r['label']:<{w}}{r['wall']:>8.1f}{r['joint']:>9.1f}{r['joint_ipopt']:>9.1f}{r['rounds']:>7}"
+              f"{r['iterations']:>6}{r['Ts']:>8.3f}  {str(r['passed']):<9}  "
+              f"within targets: {ok if r['cars'] == 4 else '-'}")
 
 
 if __name__ == "__main__":
