@@ -32,8 +32,10 @@ class OptConfig:
     ``Ts_bar`` is the fixed RL-step duration of the single-car stages and the initial guess of the shared
     ``Ts`` of the joint stage, which is bounded to ``Ts_bounds``. A car whose guided stage fails at Ts_bar
     (a grid step it cannot drive in Ts_bar, e.g. a diagonal move out of a slot) is retried with Ts_bar
-    times each ``guided_retry`` factor; its single-car stages then keep that step time, and the joint
-    stage starts from the longest such step time with every car's warm start rescaled to it.
+    times each ``guided_retry`` factor; its single-car stages then keep that step time. A car whose OBCA
+    stage fails (the obstacles leave too little room for the step time) is retried the same way with the
+    longer factors it has not tried (``obca_retry``), from its guided path driven slower. The joint stage
+    starts from the longest such step time with every car's warm start rescaled to it.
 
     Cost ``"paper"``: the stage cost c = delta^2 + v^2 omega^2 + a^2 + 1 integrated over each car's horizon.
     The paper writes the first term as "psi^2"; it is the steering angle delta^2 (the authors' code
@@ -80,6 +82,7 @@ class OptConfig:
     pair_margin: float | None = 1.5
     active_set: bool = True
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
+    obca_retry: bool = True  # retry a car whose OBCA stage fails with the guided_retry steps it has not tried
     active_set_rounds: int = 5
     obstacle_margin: float | None = 0.5  # 4-car joint on 8 strategy sets: 34 % less time than 1.0, all verified
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
@@ -153,6 +156,7 @@ class OptConfig:
         flag("final_heading_fixed")
         flag("active_set")
         flag("joint_multipliers")
+        flag("obca_retry")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> OptConfig:

@@ -122,7 +122,8 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         for i in ids:
             sol = build(i, car_cfg[i]).solve()
             record(name, sol, i, Ts=car_cfg[i].Ts_bar)
-            tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]]
+            tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
+                     and f * config.Ts_bar > car_cfg[i].Ts_bar + 1e-9]  # only steps longer than the car's now
             for factor in tries if not sol.success else ():
                 cfg = replace(config, Ts_bar=config.Ts_bar * factor)
                 sol2 = build(i, cfg).solve()
@@ -153,9 +154,15 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin)
         static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i)
 
-    # 4. OBCA, per car; its optimal duals warm-start the joint stage
-    Zo, Uo, sols, ok = single_stage("obca", lambda i, cfg: build_obca(scenario, guides[i], cfg, Zg[i], Ug[i],
-                                                                      static_pts[i], static_duals[i]))
+    # 4. OBCA, per car; its optimal duals warm-start the joint stage. A car that fails is retried with the
+    # longer steps it has not tried yet, from its guided path driven slower
+    guided_Ts = {i: car_cfg[i].Ts_bar for i in ids}
+
+    def obca_problem(i: int, cfg: OptConfig):
+        Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
+        return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i])
+
+    Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None)
     if ok:
         best = ("obca", progressive["obca"], stage_Ts())
     for i in ids:
@@ -182,11 +189,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     Ts0 = stage_Ts()
     Zj, Uj = {}, {}
     for i in ids:  # the same path in element units, driven at the joint stage's initial Ts
-        r = car_cfg[i].Ts_bar / Ts0
-        Zj[i], Uj[i] = Zo[i].copy(), Uo[i].copy()
-        Zj[i][3] *= r
-        Uj[i][0] *= r * r
-        Uj[i][1] *= r
+        Zj[i], Uj[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
     init = JointInit(Zj, Uj, static_duals, pair_duals, Ts0)
     Ts = None
     joint_ok = joint_solved = False
@@ -239,6 +242,16 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     say(f"result: {status} (trajectories from stage {best[0]}, Ts = {best[2]:.3f} s)")
     return OptResult(scenario=scenario, strategies=strategies, status=status, Ts=best[2], dt=config.dt,
                      stages=records, trajectories=dict(best[1]), progressive=progressive)
+
+
+def retimed(Z: np.ndarray, U: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same path in element units with every element r times shorter in time: v * r, a * r^2,
+    omega * r (positions, headings and steering angles unchanged, the dynamics still hold)."""
+    Z, U = Z.copy(), U.copy()
+    Z[3] *= r
+    U[0] *= r * r
+    U[1] *= r
+    return Z, U
 
 
 def _join(a, b):

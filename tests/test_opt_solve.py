@@ -1,7 +1,9 @@
 """End-to-end ``cr_opt.solve`` on small hand-written strategies (coarse collocation to stay fast)."""
 
 import math
+from dataclasses import replace
 
+import casadi as ca
 import numpy as np
 import pytest
 from opt_helpers import DATA, exact_distance
@@ -145,3 +147,45 @@ def test_a_step_too_long_for_ts_bar_is_retried_with_a_longer_step():
     assert tr.t[-1] == pytest.approx(r.Ts * s.horizon(0))
     assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
     assert r.progressive["guided"][0].t[-1] == pytest.approx(4.5 * s.horizon(0))
+
+
+def test_a_failed_obca_car_is_retried_with_a_longer_step(monkeypatch):
+    # make the OBCA stage fail at the guided step (one IPOPT iteration), as a slot exit that the obstacles
+    # make too tight for that step does; the retry at the next longer step must take over
+    import cr_opt.solve as solve_mod
+
+    real = solve_mod.build_obca
+    seen = []
+
+    def flaky(scenario, guide, cfg, Z0, U0, points, duals):
+        seen.append(cfg.Ts_bar)
+        return real(scenario, guide, replace(cfg, max_iter=1) if len(seen) == 1 else cfg, Z0, U0, points, duals)
+
+    monkeypatch.setattr(solve_mod, "build_obca", flaky)
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    r = solve(s, OptConfig(**CFG))
+    obca = [rec for rec in r.stages if rec.name == "obca"]
+    assert seen == [3.0, 4.5] and not obca[0].success
+    assert obca[1].success and obca[1].extra["Ts"] == 4.5 and obca[1].extra["retry"]
+    assert r.status == "solved"
+    assert r.progressive["obca"][0].t[-1] == pytest.approx(4.5 * s.horizon(0))
+    off = solve(s, OptConfig(**CFG, obca_retry=False))  # off: the single attempt of the paper
+    assert [rec.extra["Ts"] for rec in off.stages if rec.name == "obca"] == [3.0]
+
+
+def test_retimed_keeps_the_path_and_the_dynamics():
+    from cr_opt.collocation import dynamics_residuals
+    from cr_opt.model import bicycle
+    from cr_opt.solve import retimed
+
+    rng = np.random.default_rng(0)
+    d, N, h, wb = 3, 4, 0.6, 2.7
+    Z = rng.normal(size=(5, N * d + 1))
+    U = rng.normal(size=(2, N))
+    res = np.asarray(dynamics_residuals(ca.DM(Z), ca.DM(U), h, bicycle(wb), d))
+    Z2, U2 = retimed(Z, U, 0.75)  # elements 4/3 as long: v * 0.75, a * 0.5625, omega * 0.75
+    res2 = np.asarray(dynamics_residuals(ca.DM(Z2), ca.DM(U2), h / 0.75, bicycle(wb), d))
+    np.testing.assert_allclose(Z2[[0, 1, 2, 4]], Z[[0, 1, 2, 4]])
+    np.testing.assert_allclose(Z2[3], 0.75 * Z[3])
+    np.testing.assert_allclose(res2[[0, 1, 2, 4]], res[[0, 1, 2, 4]], atol=1e-12)  # x, y, psi, delta: same
+    np.testing.assert_allclose(res2[3], 0.75 * res[3], atol=1e-12)  # v: scaled with it (0 stays 0)

@@ -21,6 +21,7 @@ pair_margin: 1.5          # m, car-car blocks only where the warm start is close
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
+obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 obstacle_margin: 0.5      # m, static blocks only where the warm start is closer; null = all
 refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check
