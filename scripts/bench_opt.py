@@ -18,6 +18,8 @@ import argparse
 import time
 from collections import defaultdict
 
+import numpy as np
+
 from cr_opt.cli import input_period, run_verification
 from cr_opt.config import OptConfig
 from cr_opt.plots import source_stage
@@ -61,7 +63,18 @@ def run(strategies, label: str, **overrides) -> dict:
           f"bounds {ver.get('bounds_ok')}, goals {ver.get('goals_ok')}")
     joint = per.get("joint", [0, 0, 0.0, 0, 0.0])
     return {"label": label, "wall": wall, "joint": joint[2], "joint_ipopt": joint[4], "passed": bool(ver.get("passed")),
-            "Ts": result.Ts, "rounds": joint[0], "iterations": joint[1], "cars": len(result.scenario.vehicles)}
+            "Ts": result.Ts, "rounds": joint[0], "iterations": joint[1], "cars": len(result.scenario.vehicles),
+            "trajectories": result.trajectories}
+
+
+def max_gap(a: dict, b: dict) -> float:
+    """Largest rear-axle distance between two solutions' trajectories over their common samples."""
+    gap = 0.0
+    for i, ta in a.items():
+        tb = b[i]
+        n = min(len(ta.t), len(tb.t))
+        gap = max(gap, float(np.max(np.hypot(ta.x[:n] - tb.x[:n], ta.y[:n] - tb.y[:n]))))
+    return gap
 
 
 def main() -> None:
@@ -78,6 +91,9 @@ def main() -> None:
         rows.append(run(strategies, f"{name}: pruned pairs (default)"))
         if k == 0 and not args.no_all_pairs:
             rows.append(run(strategies, f"{name}: all pairs", pair_margin=None))
+            a, b = rows[-2], rows[-1]
+            print(f"  pruned vs all pairs: Ts {a['Ts']:.4f} vs {b['Ts']:.4f} s, largest position gap "
+                  f"{max_gap(a['trajectories'], b['trajectories']):.3f} m")
     w = max(len(r["label"]) for r in rows) + 2
     print(f"\n{'variant':<{w}}{'wall s':>8}{'joint s':>9}{'(IPOPT)':>9}{'rounds':>7}{'iter':>6}{'Ts':>8}  verified"
           "   targets (4 cars): wall < 20 s, joint < 10 s")
@@ -85,7 +101,7 @@ def main() -> None:
         ok = "yes" if r["wall"] < 20 and r["joint"] < 10 and r["passed"] else "no"
         print(f"{r['label']:<{w}}{r['wall']:>8.1f}{r['joint']:>9.1f}{r['joint_ipopt']:>9.1f}{r['rounds']:>7}"
               f"{r['iterations']:>6}{r['Ts']:>8.3f}  {str(r['passed']):<9}  "
-              f"within targets: {ok if r['cars'] == 4 else '-'}")
+              f"within targets: {'(reference)' if 'all pairs' in r['label'] else ok if r['cars'] == 4 else '-'}")
 
 
 if __name__ == "__main__":
