@@ -204,10 +204,11 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     return 0
 
 
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # absolute: cr-pipeline runs from any directory
 _exit_code = 0  # hydra.main drops the task's return value: keep the exit code here
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="pipeline")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pipeline")
 def _app(cfg) -> None:
     global _exit_code
     hc = HydraConfig.get()

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -11,8 +12,12 @@ from cr_opt.strategies import load_strategies
 
 def run_pipeline(tmp_path, *overrides):
     out = tmp_path / "report"
-    proc = subprocess.run([sys.executable, "-m", "cr_torchrl.pipeline", f"hydra.run.dir={out}", *overrides],
-                          capture_output=True, text=True, timeout=600)
+    # the installed command, from a directory other than the checkout: the configs are found by the
+    # package's location
+    exe = Path(sys.executable).with_name("cr-pipeline")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "cr_torchrl.pipeline"]
+    proc = subprocess.run([*cmd, f"hydra.run.dir={out}", *overrides], capture_output=True, text=True,
+                          timeout=600, cwd=tmp_path)
     return proc, out
 
 
