@@ -84,7 +84,7 @@ class OptConfig:
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
     obca_retry: bool = True  # retry a car whose OBCA stage fails with the guided_retry steps it has not tried
     active_set_rounds: int = 5
-    obstacle_margin: float | None = 0.5  # 4-car joint on 8 strategy sets: 34 % less time than 1.0, all verified
+    obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     print_level: int = 0

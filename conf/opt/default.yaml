@@ -22,7 +22,7 @@ active_set: true          # exact dense check after the joint solve, add violate
 active_set_rounds: 5
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
-obstacle_margin: 0.5      # m, static blocks only where the warm start is closer; null = all
+obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
 refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
