@@ -43,10 +43,20 @@ def test_block_derivatives_on_a_hand_made_problem():
     p.subject_to(ca.vertcat(b[0, 0] ** 3 - a[2], a[0] * a[0] * b[1, 0]), name="two")
     p.subject_to(ca.SX(2.0), name="const")  # a block with no variables at all
     p.minimize(ca.sumsqr(a) * c + ca.exp(b[0, 1]) + a[2] * b[1, 1] ** 2)
-    x = ca.vertcat(*p._x)
-    opts = nlp_mod._derivatives(x, p.f, p._g)
+    x, g = ca.vertcat(*p._x), ca.vertcat(*p._g)
+    opts = nlp_mod._derivatives(x, p.f, p._g, g)
     assert set(opts) == {"grad_f", "jac_g", "hess_lag"}
-    _assert_same(x, p.f, ca.vertcat(*p._g), opts, np.random.default_rng(0))
+    _assert_same(x, p.f, g, opts, np.random.default_rng(0))
+
+
+def test_a_problem_without_objective_solves():
+    p = NLP("feasibility")
+    a = p.var("a", 2, lb=-5.0, ub=5.0, init=1.0)
+    p.subject_to(a[0] ** 2 + a[1] ** 2, 1.0, 1.0)
+    p.subject_to(a[0] - a[1])
+    sol = p.build(OptConfig()).solve()
+    assert sol.success, sol.status
+    np.testing.assert_allclose(sol.values["a"].ravel(), [np.sqrt(0.5)] * 2, atol=1e-6)
 
 
 @pytest.mark.parametrize("fixture", ["opt_2v_conflict.json"])

@@ -80,7 +80,7 @@ class NLP:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                          "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
                          "ipopt.mu_init": 1e-4})
-        opts.update(_derivatives(x, self.f, self._g))
+        opts.update(_derivatives(x, self.f, self._g, g))
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
         def cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -93,14 +93,15 @@ class NLP:
         return prob
 
 
-def _derivatives(x: ca.SX, f, blocks: list[ca.SX]) -> dict[str, ca.Function]:
+def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Function]:
     """IPOPT's derivative functions (nlpsol's grad_f, jac_g and hess_lag options), built block by block.
 
     CasADi's own derivatives of the whole problem colour the full Jacobian and Hessian and sweep the whole
     expression graph once per colour. Here every constraint block is differentiated with respect to the
     variables it holds only, and the pieces are scattered into place (the Hessian's overlapping entries
-    summed), so a sweep covers one block; the values are the same."""
+    summed), so a sweep covers one block; the values are the same. ``g`` is the blocks stacked."""
     n = x.numel()
+    f = ca.SX(f)  # a problem without an objective has f = 0
     index = {str(v): k for k, v in enumerate(ca.symvar(x))}
     if len(index) != n or n == 0:  # names are unique by construction; if not, let casadi differentiate
         return {}
@@ -140,7 +141,6 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX]) -> dict[str, ca.Function]:
     sp = ca.Sparsity.triplet(n, n, [i for i, _ in unique], [j for _, j in unique])
     H = ca.SX(sp, ca.mtimes(S, ca.vertcat(*hvals))) if unique else ca.SX(n, n)
     J = ca.vertcat(*jac) if jac else ca.SX(0, n)
-    g = ca.vertcat(*blocks) if blocks else ca.SX(0, 1)
     return {"grad_f": ca.Function("nlp_grad_f", [x, p], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
             "jac_g": ca.Function("nlp_jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
             "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
