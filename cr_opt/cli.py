@@ -1,12 +1,14 @@
 """``cr-opt``: strategies to verified trajectories, figures and a GIF (also ``python -m cr_opt``).
 
     cr-opt solve strategies.json -o outdir/ [--config conf/opt/default.yaml] [--set key=value ...]
-                 [--dt S] [--d-min M] [--linear-solver mumps|spral] [--cost paper|authors] [--max-iter N]
+                 [--time-limit S] [--overwrite] [--dt S] [--d-min M] [--linear-solver mumps|spral]
+                 [--cost paper|authors] [--max-iter N]
     cr-opt verify outdir/trajectories.json [--json] [--write] [--d-min M] [--hold-period S|sample]
     cr-opt plot outdir/trajectories.json [-o outdir/]
 
-Exit codes: 0 solved and verified; 1 the solve failed or the verification failed (everything that exists
-is still written); 2 a bad file, option or strategy (one line naming the file or field and the fix).
+Exit codes: 0 solved and verified; 1 the solve failed, stopped at its time limit, was interrupted (SIGINT,
+SIGTERM) or the verification failed (the best trajectories, the figures and the stage table are still
+written); 2 a bad file, option, output folder or strategy (one line naming it and the fix, before any work).
 """
 
 from __future__ import annotations
@@ -19,15 +21,14 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from cr_opt.atomic import atomic_write_text
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
 # config options with their own flags: flag dest -> OptConfig field
 FLAG_FIELDS = {"dt": "dt", "d_min": "d_min", "linear_solver": "linear_solver", "cost": "cost",
-               "max_iter": "max_iter", "final": "final", "Ts_bar": "Ts_bar", "shrink": "shrink"}
+               "max_iter": "max_iter", "final": "final", "Ts_bar": "Ts_bar", "shrink": "shrink",
+               "time_limit": "time_limit"}
 
 
 class UsageError(Exception):
@@ -70,6 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override every car's arrival mark (default: the scenario's)")
     s.add_argument("--car", default="first", help="car(s) for the progressive-steps figure: an id, "
                    "'first' or 'all' (default first)")
+    s.add_argument("--time-limit", dest="time_limit", type=float, metavar="SECONDS",
+                   help="stop after this long, keeping the best trajectories so far (default 300; 0: none)")
+    s.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty folder that is not an earlier cr-opt output")
     s.add_argument("--no-figures", action="store_true", help="write no PNG figures")
     s.add_argument("--no-gif", action="store_true", help="write no GIF")
     s.add_argument("-q", "--quiet", action="store_true", help="no per-stage progress lines")
@@ -136,6 +141,8 @@ def build_config(args: argparse.Namespace):
             values[key] = yaml.safe_load(raw) if raw.strip() else None
         except yaml.YAMLError:
             values[key] = raw
+    if values.get("time_limit") == 0:  # --time-limit 0: no limit
+        values["time_limit"] = None
     try:
         return OptConfig.from_dict(values)
     except (ValueError, TypeError) as e:
@@ -154,26 +161,6 @@ def _progress_printer(quiet: bool):
             print(f"[{time.perf_counter() - t0:7.2f} s] {msg}", flush=True)
 
     return say
-
-
-def input_period(result, config, stage: str | None) -> float | None:
-    """Inputs are held per finite element of Ts / elements_per_step, except for the Bezier guess."""
-    if stage == "bezier" or result.Ts is None:
-        return None
-    return float(result.Ts) / int(config.elements_per_step)
-
-
-def run_verification(scenario, trajectories, d_min: float, Ts: float | None, period: float | None):
-    from cr_opt.verify import VerifyInputError, verify
-
-    if not trajectories:
-        return None
-    try:
-        return verify(scenario, trajectories, d_min=d_min, Ts=Ts, hold_period=period)
-    except (VerifyInputError, RuntimeError) as e:
-        return {"passed": False, "min_clearance_static": None, "min_clearance_vehicles": None,
-                "max_drift": None, "bounds_ok": False, "goals_ok": False, "d_min": d_min,
-                "problems": [f"could not verify: {e}"], "error": str(e)}
 
 
 def _pick_cars(spec: str, ids: list[int]) -> list[int]:
@@ -214,30 +201,6 @@ def write_figures(data, out: Path, cars: list[int], figures: bool = True, gif: b
     return written, warnings
 
 
-def _finite(tr) -> bool:
-    from cr_opt.result import SIGNALS
-
-    return all(bool(np.all(np.isfinite(np.asarray(getattr(tr, k), float)))) for k in ("t",) + SIGNALS)
-
-
-def _drop_nonfinite(result) -> list[str]:
-    """Cars whose arrays hold NaN or inf (a diverged solve) cannot be stored or verified: drop them, and a
-    'solved' result with such a car becomes failed:nonfinite. Returns the warnings."""
-    warnings = []
-    bad = sorted(i for i, tr in result.trajectories.items() if not _finite(tr))
-    if bad:
-        result.trajectories = {i: tr for i, tr in result.trajectories.items() if i not in bad}
-        warnings.append(f"car(s) {bad}: the final trajectories hold NaN/inf values and were left out")
-        if result.solved:
-            result.status = "failed:nonfinite"
-    for name, cars in list(result.progressive.items()):
-        badp = sorted(i for i, tr in cars.items() if not _finite(tr))
-        if badp:
-            result.progressive[name] = {i: tr for i, tr in cars.items() if i not in badp}
-            warnings.append(f"stage {name}: car(s) {badp} hold NaN/inf values and were left out of the file")
-    return warnings
-
-
 def _name_car_and_step(e: Exception, path: str) -> str:
     """A strategies error, with 'car <id>, step <k>' spelled out when the field is vehicles[i].states[k]."""
     import re
@@ -254,6 +217,9 @@ def _name_car_and_step(e: Exception, path: str) -> str:
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
+    from cr_opt.budget import Budget, interrupt_on_signals
+    from cr_opt.outdir import OutputDirError, prepare
+    from cr_opt.solve import solve
     from cr_opt.strategies import StrategiesError, load_strategies
 
     try:
@@ -267,44 +233,41 @@ def cmd_solve(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         strategies = replace(strategies, scenario=strategies.scenario.with_arrival(args.on_arrival))
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"-o {out}: exists and is not a folder (fix: give a folder)")
     cars_all = [v.id for v in strategies.scenario.vehicles]
     cars = _pick_cars(args.car, cars_all)
-    try:
-        from cr_opt.solve import solve
-    except ImportError as e:
-        _err(f"the optimiser cr_opt.solve is not available: {e}")
-        return EXIT_FAIL
+    try:  # before any work: a folder that cannot take the results is an error now, not after the solve
+        out = prepare(Path(args.out), overwrite=args.overwrite)
+    except OutputDirError as e:
+        raise UsageError(str(e)) from None
     say = _progress_printer(args.quiet)
     sc = strategies.scenario
+    limit = "no time limit" if config.time_limit is None else f"time limit {config.time_limit:g} s"
     say(f"solving {args.strategies}: scenario {sc.name}, {sc.n_vehicles} car(s), steps "
-        f"{ {i: strategies.horizon(i) for i in cars_all} }, complete={strategies.complete}")
-    t0 = time.perf_counter()
-    try:
-        result = solve(strategies, config, progress=say)
-    except (ValueError, TypeError) as e:
-        raise UsageError(f"{args.strategies}: {e}") from None
-    except Exception as e:  # noqa: BLE001 - an internal error: one line here, the traceback in a file
-        out.mkdir(parents=True, exist_ok=True)
-        log = atomic_write_text(out / "error.log", traceback.format_exc())
-        _err(f"internal error in the solver: {type(e).__name__}: {e} (traceback in {log})")
-        return EXIT_FAIL
-    wall = time.perf_counter() - t0
+        f"{ {i: strategies.horizon(i) for i in cars_all} }, complete={strategies.complete}, {limit}")
+    budget = Budget(config.time_limit)
+    with interrupt_on_signals(budget):  # a signal stops the solve, and cannot cut the writing short
+        try:
+            result = solve(strategies, config, progress=say, budget=budget)
+        except (ValueError, TypeError) as e:
+            raise UsageError(f"{args.strategies}: {e}") from None
+        except Exception as e:  # noqa: BLE001 - an internal error: one line here, the traceback in a file
+            log = atomic_write_text(out / "error.log", traceback.format_exc())
+            _err(f"internal error in the solver: {type(e).__name__}: {e} (traceback in {log})")
+            return EXIT_FAIL
+        return _write_solve(args, config, result, out, cars)
 
-    from cr_opt.plots import plot_data, source_stage
+
+def _write_solve(args: argparse.Namespace, config, result, out: Path, cars: list[int]) -> int:
+    from cr_opt.outdir import remove_stale
+    from cr_opt.plots import plot_data
     from cr_opt.trajectories import write_trajectories
 
-    stage = source_stage(result)
-    warnings = _drop_nonfinite(result)
-    period = input_period(result, config, stage)
-    result.verification = run_verification(result.scenario, result.trajectories, config.d_min, result.Ts, period)
-    out.mkdir(parents=True, exist_ok=True)
-    extra = {"source_stage": stage, "wall_seconds": round(wall, 3), "strategies_file": str(args.strategies)}
-    path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(), input_period=period,
-                              extra=extra)
+    extra = {"source_stage": result.stage, "wall_seconds": round(result.wall_seconds, 3),
+             "strategies_file": str(args.strategies), "warnings": result.warnings}
+    path = write_trajectories(out / "trajectories.json", result, config=config.to_dict(),
+                              input_period=result.input_period, extra=extra)
     files = [path]
+    warnings = list(result.warnings)
     if result.trajectories:
         data = plot_data(result, config.to_dict())
         figs, fig_warnings = write_figures(data, out, [c for c in cars if c in result.trajectories],
@@ -313,11 +276,19 @@ def cmd_solve(args: argparse.Namespace) -> int:
         warnings += fig_warnings
     else:
         warnings.append("no trajectories: no figures")
-    print_summary(result, stage, wall, files, warnings)
+    lines = summary_lines(result, files + [out / "summary.txt"], warnings)
+    files.append(atomic_write_text(out / "summary.txt", "\n".join(lines) + "\n"))
+    stale = remove_stale(out, files)
+    print("\n" + "\n".join(lines))
+    if stale:
+        print(f"removed  {', '.join(stale)} (left by an earlier solve in this folder)")
     if not result.solved:
-        _err(f"the solve failed ({result.status}; see the stage table); wrote what exists to {out}")
+        what = {"timeout": f"stopped at the time limit ({config.time_limit:g} s)", "interrupted": "interrupted"}
+        kind = result.status.split(":", 1)[0]
+        _err(f"{what.get(kind, 'the solve failed')} ({result.status}; see the stage table); wrote the best "
+             f"trajectories it has to {out}")
         return EXIT_FAIL
-    if not (result.verification or {}).get("passed", False):
+    if not result.verified:
         _err(f"the trajectories do not pass verification; wrote them to {path}")
         return EXIT_FAIL
     return EXIT_OK
@@ -368,36 +339,32 @@ def car_table(scenario, trajectories, steps: dict[int, int], verification: dict[
     return lines
 
 
-def print_summary(result, stage: str | None, wall: float, files: list[Path], warnings: list[str]) -> None:
-    from cr_opt.verify import summary_lines
+def summary_lines(result, files: list[Path], warnings: list[str]) -> list[str]:
+    """The one-screen summary of a solve: status, cars, stages, verification, files."""
+    from cr_opt.verify import summary_lines as verification_lines
 
     sc = result.scenario
     steps = {i: result.strategies.horizon(i) for i in result.strategies.states}
-    print()
-    print(f"== cr-opt: {sc.name}, {sc.n_vehicles} car(s), strategies from "
-          f"{result.strategies.source.get('kind', '?')} ==")
-    Ts = f"{result.Ts:.4f} s" if result.Ts else "n/a"
-    print(f"status   {result.status}   (final trajectories from stage {stage or 'n/a'})")
-    print(f"Ts       {Ts}   wall time {wall:.2f} s")
-    print("cars")
-    for line in car_table(sc, result.trajectories, steps, result.verification):
-        print(line)
-    print("stages")
-    for line in stage_table([s.to_dict() for s in result.stages]):
-        print(line)
+    out = [f"== cr-opt: {sc.name}, {sc.n_vehicles} car(s), strategies from "
+           f"{result.strategies.source.get('kind', '?')} ==",
+           f"status   {result.status}   (final trajectories from stage {result.stage or 'n/a'})",
+           f"Ts       {f'{result.Ts:.4f} s' if result.Ts else 'n/a'}   wall time {result.wall_seconds:.2f} s",
+           "cars", *car_table(sc, result.trajectories, steps, result.verification),
+           "stages", *stage_table([s.to_dict() for s in result.stages])]
     failed = [s for s in result.stages if not s.success]
     if failed:
-        print("not converged: " + "; ".join(
+        out.append("not converged: " + "; ".join(
             f"{s.name}{'' if s.vehicle is None else f' car {s.vehicle}'} ({s.status})" for s in failed[:6])
             + (f"; ... {len(failed) - 6} more" if len(failed) > 6 else ""))
+    for p in result.problems:
+        out.append(f"problem: car {p.get('car')}, step {p.get('step')}: {p.get('reason')}")
     if result.verification is not None:
-        for line in summary_lines(result.verification):
-            print(line)
+        out += verification_lines(result.verification)
     else:
-        print("verification: nothing to verify (no trajectories)")
-    for w in warnings:
-        print(f"warning: {w}")
-    print("wrote    " + "\n         ".join(str(f) for f in files))
+        out.append("verification: nothing to verify (no trajectories)")
+    out += [f"warning: {w}" for w in warnings]
+    out.append("wrote    " + "\n         ".join(str(f) for f in files))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -431,7 +398,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
                     raise ValueError
             except ValueError:
                 raise UsageError(f"--hold-period {args.hold_period!r}: expected seconds > 0 or 'sample'") from None
-    rep = run_verification(tr.scenario, tr.vehicles, d_min, tr.Ts, hold)
+    from cr_opt.solve import verification
+
+    rep = verification(tr.scenario, tr.vehicles, d_min, tr.Ts, hold)
     if rep is None:
         print(f"{args.trajectories}: status {tr.status}, no trajectories to verify")
         return EXIT_FAIL

@@ -87,6 +87,7 @@ class OptConfig:
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
+    time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
     print_level: int = 0
     ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}
 
@@ -132,6 +133,7 @@ class OptConfig:
         pos_num("tight_margin", allow_zero=True)
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
+        pos_num("time_limit", allow_none=True)
         if self.shrink >= 1.25:
             raise OptConfigError("shrink", f"{self.shrink} leaves no square of a 2.5 m cell; use < 1.25")
         b = self.Ts_bounds
@@ -179,7 +181,7 @@ class OptConfig:
         for k in ("Ts_bounds", "guided_retry"):
             if isinstance(kw.get(k), list):
                 kw[k] = tuple(kw[k])
-        for k in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "shrink", "final_heading_tol"):
+        for k in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "shrink", "final_heading_tol", "time_limit"):
             if isinstance(kw.get(k), int) and not isinstance(kw.get(k), bool):
                 kw[k] = float(kw[k])
         return cls(**kw)

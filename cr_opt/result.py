@@ -76,7 +76,16 @@ class OptResult:
     trajectories: dict[int, CarTrajectory]  # the best trajectories reached, resampled at dt
     progressive: dict[str, dict[int, CarTrajectory]] = field(default_factory=dict)  # stage -> car -> traj
     verification: dict[str, Any] | None = None
+    stage: str | None = None  # the stage the final trajectories come from
+    input_period: float | None = None  # inputs are held constant per this many seconds (None: per sample)
+    warnings: list[str] = field(default_factory=list)
+    problems: list[dict[str, Any]] = field(default_factory=list)  # named causes: {car, step, reason}
+    wall_seconds: float = 0.0
 
     @property
     def solved(self) -> bool:
         return self.status == "solved"
+
+    @property
+    def verified(self) -> bool:
+        return bool((self.verification or {}).get("passed", False))

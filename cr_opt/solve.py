@@ -1,12 +1,16 @@
-"""``solve``: strategies -> trajectories, through the progressive stages of paper section 4.
+"""``solve``: strategies -> verified trajectories, through the progressive stages of paper section 4.
 
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar), 3 H-OBCA duals, 4 OBCA OCP (per car),
 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations).
-A stage that fails is recorded and the next stage still starts from its iterate. ``status`` is "solved"
-when the joint solve converged and its exact check is clean (so a failed guided stage that the joint stage
-recovers from, which happens when a grid step needs more than Ts_bar, still gives "solved"), else
-"failed:<first failed stage>". ``trajectories`` holds the joint stage's when it converged, else the last
-stage that every car passed (the Bezier guess at worst). Nothing here raises for a solver failure.
+A stage that fails is recorded and the next stage still starts from its iterate.
+
+The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean;
+"failed:<stage>" names the stage whose failure left no solution (a failed single-car stage that the joint
+stage recovers from, as when a grid step needs more than Ts_bar, still gives "solved"); "timeout:<stage>"
+or "interrupted:<stage>" names the stage that the time limit (``OptConfig.time_limit``) or a signal cut
+short. ``trajectories`` hold the joint stage's when it converged, else those of the last stage that every
+car passed (the Bezier guess at worst), with non-finite cars dropped, and ``verification`` is their
+independent check. Nothing here raises for a solver failure.
 
 Stage records: name (bezier, guided, hobca_dual, obca, joint_dual, joint), vehicle (single-car stages),
 IPOPT status, iterations, solve seconds, objective; ``extra`` has build_seconds (nlpsol creation),
@@ -15,17 +19,19 @@ variables, constraints, max_violation, and for joint rounds the point counts and
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 
+from cr_opt.budget import Budget
 from cr_opt.collocation import evaluate
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
-from cr_opt.result import CarTrajectory, OptResult, StageRecord
+from cr_opt.result import SIGNALS, CarTrajectory, OptResult, StageRecord
 from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_check, pair_selection, tight_points
-from cr_opt.stages.nlp import Solution
+from cr_opt.stages.nlp import STOPPED, Solution, use_budget
 from cr_opt.stages.obca import (
     PairDuals,
     Points,
@@ -68,30 +74,40 @@ def _bezier_trajectory(scenario, g: CarGuide, config: OptConfig) -> CarTrajector
     return CarTrajectory(g.id, t, *z, grad(z[3]), grad(z[4]))
 
 
-def solve(strategies: Strategies, config: OptConfig | None = None,
-          progress: Progress | None = None) -> OptResult:
-    """Run every stage on ``strategies``. Never raises for a solver failure; raises TypeError/ValueError for
-    bad input, naming the field."""
-    if not isinstance(strategies, Strategies):
-        raise TypeError(f"strategies: expected cr_opt.strategies.Strategies, got {type(strategies).__name__}")
-    config = OptConfig() if config is None else config
-    if not isinstance(config, OptConfig):
-        raise TypeError(f"config: expected OptConfig, got {type(config).__name__}")
-    config.validate()
-    say = progress or (lambda _msg: None)
-    scenario = strategies.scenario
-    guides: dict[int, CarGuide] = {}
-    for v in scenario.vehicles:
-        try:
-            guides[v.id] = car_guide(scenario, strategies.states[v.id], v.id, config)
-        except (KeyError, ValueError) as e:
-            raise ValueError(f"strategies.vehicles[id={v.id}].states: {e}") from None
-    ids = sorted(guides)
-    records: list[StageRecord] = []
-    progressive: dict[str, dict[int, CarTrajectory]] = {}
-    failed: list[str] = []
+class _Stop(Exception):
+    """The budget ran out (or a signal came) during ``stage``."""
 
-    def record(name: str, sol: Solution, vehicle: int | None, **extra) -> None:
+    def __init__(self, reason: str, stage: str):
+        super().__init__(f"{reason}:{stage}")
+        self.reason, self.stage = reason, stage
+
+
+class _Run:
+    """The state of one solve: stage records, the progressive trajectories, the best result so far."""
+
+    def __init__(self, strategies: Strategies, config: OptConfig, say: Progress, budget: Budget):
+        self.strategies, self.config, self.say, self.budget = strategies, config, say, budget
+        self.scenario = strategies.scenario
+        self.records: list[StageRecord] = []
+        self.progressive: dict[str, dict[int, CarTrajectory]] = {}
+        self.failed: list[str] = []
+        self.best: tuple[str, dict[int, CarTrajectory], float | None] | None = None
+        self.guides: dict[int, CarGuide] = {}
+        for v in self.scenario.vehicles:
+            try:
+                self.guides[v.id] = car_guide(self.scenario, strategies.states[v.id], v.id, config)
+            except (KeyError, ValueError) as e:
+                raise ValueError(f"strategies.vehicles[id={v.id}].states: {e}") from None
+        self.ids = sorted(self.guides)
+
+    def check(self, stage: str) -> None:
+        """Stop here if the budget is spent."""
+        reason = self.budget.reason
+        if reason:
+            raise _Stop(reason, stage)
+
+    def record(self, name: str, sol: Solution, vehicle: int | None, **extra) -> None:
+        """Store a solve; a solve that the budget stopped ends the run."""
         rec = StageRecord(name=name, status=sol.status, iterations=sol.iterations,
                           seconds=sol.seconds + sol.build_seconds,
                           objective=None if not np.isfinite(sol.objective) else sol.objective,
@@ -99,20 +115,59 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
                           extra={"solve_seconds": sol.seconds, "build_seconds": sol.build_seconds,
                                  "variables": sol.size[0], "constraints": sol.size[1],
                                  "max_violation": sol.max_violation, **extra})
-        records.append(rec)
+        self.records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
-        say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {rec.seconds:.2f} s "
-            f"(IPOPT {sol.seconds:.2f} s, {sol.size[0]} variables)")
-        if not sol.success and name not in failed:
-            failed.append(name)
+        self.say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {rec.seconds:.2f} s "
+                 f"(IPOPT {sol.seconds:.2f} s, {sol.size[0]} variables)")
+        if sol.status == STOPPED:
+            raise _Stop(self.budget.reason or "timeout", name)
+        if not sol.success and name not in self.failed:
+            self.failed.append(name)
+
+
+def solve(strategies: Strategies, config: OptConfig | None = None, progress: Progress | None = None,
+          budget: Budget | None = None) -> OptResult:
+    """Run every stage on ``strategies`` within ``budget`` (default: ``config.time_limit`` from now) and
+    return the finished result. Never raises for a solver failure, a timeout or an interrupt; raises
+    TypeError/ValueError for bad input, naming the field."""
+    if not isinstance(strategies, Strategies):
+        raise TypeError(f"strategies: expected cr_opt.strategies.Strategies, got {type(strategies).__name__}")
+    config = OptConfig() if config is None else config
+    if not isinstance(config, OptConfig):
+        raise TypeError(f"config: expected OptConfig, got {type(config).__name__}")
+    config.validate()
+    budget = Budget(config.time_limit) if budget is None else budget
+    t0 = time.perf_counter()
+    run = _Run(strategies, config, progress or (lambda _msg: None), budget)
+    stopped: _Stop | None = None
+    joint_ok = False
+    with use_budget(budget):
+        try:
+            joint_ok = _stages(run)
+        except _Stop as e:
+            stopped = e
+    if stopped is not None:
+        status = f"{stopped.reason}:{stopped.stage}"
+        run.say(f"stage {stopped.stage}: stopped ({stopped.reason}) after {budget.elapsed():.1f} s")
+    elif joint_ok:
+        status = "solved"
+    else:
+        status = "failed:joint"
+    return _finish(run, status, time.perf_counter() - t0)
+
+
+def _stages(run: _Run) -> bool:
+    """Every stage in order; True when the joint stage converged with a clean exact check."""
+    scenario, config, guides, ids, say = run.scenario, run.config, run.guides, run.ids, run.say
+    progressive, record = run.progressive, run.record
 
     # 1. Bezier guess
     progressive["bezier"] = {}
     for i in ids:
         progressive["bezier"][i] = _bezier_trajectory(scenario, guides[i], config)
-        records.append(StageRecord("bezier", "ok", vehicle=i))
+        run.records.append(StageRecord("bezier", "ok", vehicle=i))
         say(f"stage bezier car {i}: ok")
-    best = ("bezier", {i: progressive["bezier"][i] for i in ids}, config.Ts_bar)
+    run.best = ("bezier", dict(progressive["bezier"]), config.Ts_bar)
 
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
 
@@ -120,11 +175,13 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
         for i in ids:
+            run.check(name)
             sol = build(i, car_cfg[i]).solve()
             record(name, sol, i, Ts=car_cfg[i].Ts_bar)
             tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
                      and f * config.Ts_bar > car_cfg[i].Ts_bar + 1e-9]  # only steps longer than the car's now
             for factor in tries if not sol.success else ():
+                run.check(name)
                 cfg = replace(config, Ts_bar=config.Ts_bar * factor)
                 sol2 = build(i, cfg).solve()
                 record(name, sol2, i, Ts=cfg.Ts_bar, retry=True)
@@ -145,14 +202,15 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         "guided", lambda i, cfg: build_guided(scenario, guides[i], cfg, bezier_states(scenario, guides[i], cfg)),
         config.guided_retry)
     if ok:
-        best = ("guided", progressive["guided"], stage_Ts())
+        run.best = ("guided", progressive["guided"], stage_Ts())
 
     # 3. H-OBCA duals against the static obstacles
     static_pts: dict[int, Points] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
+        run.check("hobca_dual")
         static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin)
-        static_duals[i] = _static_ws(scenario, Zg[i], static_pts[i], config, record, i)
+        static_duals[i] = _static_ws(run, Zg[i], static_pts[i], i)
 
     # 4. OBCA, per car; its optimal duals warm-start the joint stage. A car that fails is retried with the
     # longer steps it has not tried yet, from its guided path driven slower
@@ -164,7 +222,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
 
     Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None)
     if ok:
-        best = ("obca", progressive["obca"], stage_Ts())
+        run.best = ("obca", progressive["obca"], stage_Ts())
     for i in ids:
         static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
@@ -172,17 +230,18 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
             add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=1)
             if add:
                 static_pts[i] = {**static_pts[i], **add}
-                static_duals[i] = _join(static_duals[i], _static_ws(scenario, Zo[i], add, config, record, i))
+                static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
 
     # 5. car-car duals (and blocks between the columns wherever a warm start is tight)
+    run.check("joint_dual")
     pair_pts = pair_selection(scenario, guides, Zo, config)
     if config.tight_margin > 0:
         tight_static, tight_pairs = tight_points(scenario, guides, Zo, config, static_pts, pair_pts, tag=2)
         pair_pts = {**pair_pts, **tight_pairs}
         for i, add in tight_static.items():
             static_pts[i] = {**static_pts[i], **add}
-            static_duals[i] = _join(static_duals[i], _static_ws(scenario, Zo[i], add, config, record, i))
-    pair_duals = _pair_ws(scenario, Zo, pair_pts, config, record)
+            static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
+    pair_duals = _pair_ws(run, Zo, pair_pts)
 
     # 6. joint, with the exact check and re-solve; later rounds add blocks and start from the last round's
     # primal-dual solution
@@ -191,10 +250,10 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
     for i in ids:  # the same path in element units, driven at the joint stage's initial Ts
         Zj[i], Uj[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
     init = JointInit(Zj, Uj, static_duals, pair_duals, Ts0)
-    Ts = None
-    joint_ok = joint_solved = False
+    joint_ok = False
     warm = None
     for rnd in range(config.active_set_rounds + 1):
+        run.check("joint")
         prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm,
                            list(sols.values()) if rnd == 0 and config.joint_multipliers else None)
         sol = prob.solve()
@@ -208,10 +267,11 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
         Ts = float(sol.values["Ts"][0, 0])
         h = Ts / config.elements_per_step
         progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
+        # even with violations left, a converged joint solve beats the earlier stages
+        run.best = ("joint", progressive["joint"], Ts)
         chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
-        records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
-                                 min_clearance_static=_finite(chk.min_static))
-        joint_solved = True
+        run.records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
+                                     min_clearance_static=_finite(chk.min_static))
         if not config.active_set or chk.clean:
             joint_ok = True  # clean, or the check is off
             break
@@ -225,23 +285,69 @@ def solve(strategies: Strategies, config: OptConfig | None = None,
             sd[i] = static_duals_from(sol, f"c{i}", static_pts[i])
             if i in chk.new_static:
                 static_pts[i] = {**static_pts[i], **chk.new_static[i]}
-                sd[i] = _join(sd[i], _static_ws(scenario, Z[i], chk.new_static[i], config, record, i))
+                sd[i] = _join(sd[i], _static_ws(run, Z[i], chk.new_static[i], i))
         pd = pair_duals_from(sol, pair_pts)
         if chk.new_pairs:
             pair_pts = {**pair_pts, **chk.new_pairs}
-            pd = _join(pd, _pair_ws(scenario, Z, chk.new_pairs, config, record))
+            pd = _join(pd, _pair_ws(run, Z, chk.new_pairs))
         init = JointInit(Z, U, sd, pd, Ts)
         warm = sol
-    if joint_solved:  # even with violations left, the converged joint solve beats the earlier stages
-        best = ("joint", progressive["joint"], Ts)
-    if joint_ok:
-        status = "solved"
-    else:
-        failed.append("joint")
-        status = f"failed:{failed[0]}"
-    say(f"result: {status} (trajectories from stage {best[0]}, Ts = {best[2]:.3f} s)")
-    return OptResult(scenario=scenario, strategies=strategies, status=status, Ts=best[2], dt=config.dt,
-                     stages=records, trajectories=dict(best[1]), progressive=progressive)
+    return joint_ok
+
+
+def _finite_car(tr: CarTrajectory) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(getattr(tr, k), float)))) for k in ("t",) + SIGNALS)
+
+
+def _finish(run: _Run, status: str, wall: float) -> OptResult:
+    stage, trajectories, Ts = run.best if run.best is not None else (None, {}, None)
+    result = OptResult(scenario=run.scenario, strategies=run.strategies, status=status, Ts=Ts, dt=run.config.dt,
+                       stages=run.records, trajectories=dict(trajectories), progressive=run.progressive,
+                       stage=stage, wall_seconds=wall)
+    finish(result, run.config)
+    run.say(f"result: {result.status} (trajectories from stage {stage}, Ts = "
+            f"{'n/a' if Ts is None else f'{Ts:.3f} s'}), {wall:.1f} s")
+    return result
+
+
+def finish(result: OptResult, config: OptConfig) -> OptResult:
+    """Make a result what users get (in place, and returned): cars with non-finite values dropped (a
+    diverged solve; a "solved" result with one becomes failed:nonfinite), how the inputs are held, and the
+    verification of the final trajectories."""
+    bad = sorted(i for i, tr in result.trajectories.items() if not _finite_car(tr))
+    if bad:
+        result.trajectories = {i: tr for i, tr in result.trajectories.items() if i not in bad}
+        result.warnings.append(f"car(s) {bad}: the final trajectories hold NaN/inf values and were left out")
+        if result.solved:
+            result.status = "failed:nonfinite"
+    for name, cars in list(result.progressive.items()):
+        badp = sorted(i for i, tr in cars.items() if not _finite_car(tr))
+        if badp:
+            result.progressive[name] = {i: tr for i, tr in cars.items() if i not in badp}
+            result.warnings.append(f"stage {name}: car(s) {badp} hold NaN/inf values and were left out")
+    # the NLPs hold the inputs per finite element; the Bezier guess's are finite differences per sample
+    Ts = result.Ts
+    result.input_period = (None if result.stage in (None, "bezier") or Ts is None
+                           else float(Ts) / config.elements_per_step)
+    result.verification = verification(result.scenario, result.trajectories, config.d_min, Ts,
+                                       result.input_period)
+    return result
+
+
+def verification(scenario, trajectories: dict[int, CarTrajectory], d_min: float, Ts: float | None,
+                 period: float | None) -> dict | None:
+    """The independent check (:func:`cr_opt.verify.verify`), or a failed report that says why it could not
+    run; None when there is nothing to verify."""
+    from cr_opt.verify import VerifyInputError, verify
+
+    if not trajectories:
+        return None
+    try:
+        return verify(scenario, trajectories, d_min=d_min, Ts=Ts, hold_period=period)
+    except (VerifyInputError, RuntimeError) as e:
+        return {"passed": False, "min_clearance_static": None, "min_clearance_vehicles": None,
+                "max_drift": None, "bounds_ok": False, "goals_ok": False, "d_min": d_min,
+                "problems": [f"could not verify: {e}"], "error": str(e)}
 
 
 def retimed(Z: np.ndarray, U: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -270,20 +376,22 @@ def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def _static_ws(scenario, Z, points, config, record, i) -> StaticDuals | None:
+def _static_ws(run: _Run, Z, points, i) -> StaticDuals | None:
     if not any(points.values()):
         return None
-    sol = build_static_dual_ws(scenario, Z, points, config).solve()
-    record("hobca_dual", sol, i)
+    run.check("hobca_dual")
+    sol = build_static_dual_ws(run.scenario, Z, points, run.config).solve()
+    run.record("hobca_dual", sol, i)
     return static_duals_from(sol, "", points)
 
 
-def _pair_ws(scenario, Z, points, config, record) -> PairDuals | None:
+def _pair_ws(run: _Run, Z, points) -> PairDuals | None:
     if not any(points.values()):
         return None
-    sol = build_pair_dual(scenario, Z, points, config).solve()
-    record("joint_dual", sol, None, pair_points=sum(len(v) for v in points.values()))
+    run.check("joint_dual")
+    sol = build_pair_dual(run.scenario, Z, points, run.config).solve()
+    run.record("joint_dual", sol, None, pair_points=sum(len(v) for v in points.values()))
     return pair_duals_from(sol, points)
 
 
-__all__ = ["solve", "resample"]
+__all__ = ["finish", "resample", "retimed", "solve", "verification"]

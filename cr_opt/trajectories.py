@@ -1,6 +1,7 @@
 """The trajectories file, format ``cr-trajectories/1`` (``shared/formats.md``): write, read, validate.
 
-Keys fixed by the format: ``format``, ``scenario``, ``status`` ("solved" or "failed:<stage>"), ``Ts``,
+Keys fixed by the format: ``format``, ``scenario``, ``status`` ("solved", or "failed:<stage>",
+"timeout:<stage>", "interrupted:<stage>": the stage that failed, or that the time limit or a signal stopped), ``Ts``,
 ``dt``, ``vehicles`` ([{id, t, x, y, psi, v, delta, a, omega}], rear-axle pose, every car on the common
 resample step ``dt`` from t = 0; only the last step, which ends at the car's horizon, may be shorter),
 ``stages`` (one record per solve) and ``verification``. This writer adds:
@@ -69,6 +70,9 @@ class Trajectories:
 # ------------------------------------------------------------------------------------------------------
 # writing
 # ------------------------------------------------------------------------------------------------------
+STOP_KINDS = ("failed", "timeout", "interrupted")  # <kind>:<stage> statuses of a solve that did not finish
+
+
 def _clean(x: Any) -> Any:
     """JSON-safe: numpy scalars to Python, non-finite floats to None."""
     if isinstance(x, dict):
@@ -214,9 +218,10 @@ def validate_trajectories_dict(data: Any, source: str = "<dict>") -> Trajectorie
     except ScenarioError as e:
         raise TrajectoriesError(source, f"scenario.{e.field}", e.problem, e.fix) from e
     status = data["status"]
-    if not isinstance(status, str) or not (status == "solved" or
-                                           (status.startswith("failed:") and len(status) > 7)):
-        raise TrajectoriesError(source, "status", f"expected 'solved' or 'failed:<stage>', got {status!r}")
+    kind, _, stage = status.partition(":") if isinstance(status, str) else ("", "", "")
+    if not (status == "solved" or (kind in STOP_KINDS and stage)):
+        raise TrajectoriesError(source, "status", "expected 'solved', 'failed:<stage>', 'timeout:<stage>' or "
+                                f"'interrupted:<stage>', got {status!r}")
     Ts = _number(source, "Ts", data["Ts"], allow_none=status != "solved")
     dt = _number(source, "dt", data["dt"])
     assert dt is not None

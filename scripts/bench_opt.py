@@ -15,14 +15,11 @@ verification passes.
 from __future__ import annotations
 
 import argparse
-import time
 from collections import defaultdict
 
 import numpy as np
 
-from cr_opt.cli import input_period, run_verification
 from cr_opt.config import OptConfig
-from cr_opt.plots import source_stage
 from cr_opt.solve import solve
 from cr_opt.strategies import load_strategies
 
@@ -37,12 +34,9 @@ def planner_strategies(scenario: str = "parking_4v"):
 
 def run(strategies, label: str, **overrides) -> dict:
     config = OptConfig.from_dict(overrides)
-    t0 = time.perf_counter()
     result = solve(strategies, config)
-    wall = time.perf_counter() - t0
-    stage = source_stage(result)
-    ver = run_verification(result.scenario, list(result.trajectories.values()), config.d_min, result.Ts,
-                           input_period(result, config, stage)) or {}
+    wall = result.wall_seconds
+    ver = result.verification or {}
     per = defaultdict(lambda: [0, 0, 0.0, 0, 0.0])  # solves, iterations, seconds, failures, IPOPT seconds
     for r in result.stages:
         p = per[r.name]

@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -13,7 +14,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import cr_opt.solve as real_solve
 from cr_opt.cli import main
+from cr_opt.plots import source_stage
 from cr_opt.result import StageRecord
 from cr_opt.scenario import Pose2
 from cr_opt.strategies import Strategies, write_strategies
@@ -44,11 +47,13 @@ class FakeSolver:
     def __init__(self, make):
         self.make, self.calls = make, []
 
-    def solve(self, strategies, config, progress=None):
+    def solve(self, strategies, config, progress=None, budget=None):
         self.calls.append((strategies, config))
         if progress:
             progress("stage fake: ok")
-        return self.make(strategies)
+        result = self.make(strategies)
+        result.stage = result.stage or source_stage(result)
+        return real_solve.finish(result, config)  # finished as the real solve finishes its results
 
 
 @pytest.fixture
@@ -60,6 +65,7 @@ def install(monkeypatch, make):
     fake = FakeSolver(make)
     mod = types.ModuleType("cr_opt.solve")
     mod.solve = fake.solve
+    mod.verification = real_solve.verification
     monkeypatch.setitem(sys.modules, "cr_opt.solve", mod)
     return fake
 
@@ -78,8 +84,8 @@ def test_solve_writes_everything_and_passes(monkeypatch, strategies_file, tmp_pa
     assert rc == 0, text
     names = {p.name for p in out.iterdir()}
     assert names == {"trajectories.json", "progressive_car0.png", "progressive_car1.png", "snapshots.png",
-                     "profiles.png", "clearance.png", "animation.gif"}
-    for n in names - {"trajectories.json", "animation.gif"}:
+                     "profiles.png", "clearance.png", "animation.gif", "summary.txt"}
+    for n in names - {"trajectories.json", "animation.gif", "summary.txt"}:
         with Image.open(out / n) as im:
             assert im.format == "PNG" and im.width > 600
     with Image.open(out / "animation.gif") as im:
@@ -96,6 +102,7 @@ def test_solve_writes_everything_and_passes(monkeypatch, strategies_file, tmp_pa
     assert "10.75 s" in text and "joint" in text and "Solve_Succeeded" in text
     assert "verification PASSED" in text and "vehicles 0.7000 m" in text
     assert len(fake.calls) == 1
+    assert (out / "summary.txt").read_text().splitlines()[1].startswith("status   solved")
 
 
 def test_config_composition(monkeypatch, strategies_file, tmp_path):
@@ -108,7 +115,7 @@ def test_config_composition(monkeypatch, strategies_file, tmp_path):
     cfg = fake.calls[0][1]
     assert (cfg.max_iter, cfg.cost, cfg.dt, cfg.pair_margin, cfg.Ts_bounds) == (50, "authors", 0.025, None,
                                                                                 (0.5, 8.0))
-    assert [p.name for p in (tmp_path / "o").iterdir()] == ["trajectories.json"]
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["summary.txt", "trajectories.json"]
     default = Path(__file__).parent.parent / "conf" / "opt" / "default.yaml"
     if default.exists():  # the project's own config file composes too
         assert main(["solve", str(strategies_file), "-o", str(tmp_path / "d"), "--config", str(default),
@@ -152,7 +159,7 @@ def test_failed_solve_without_trajectories(monkeypatch, strategies_file, tmp_pat
     assert "failed:guided" in cap.err and "no trajectories" in cap.out
     tr = load_trajectories(out / "trajectories.json")
     assert tr.status == "failed:guided" and tr.vehicles == {} and tr.verification is None
-    assert [p.name for p in out.iterdir()] == ["trajectories.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["summary.txt", "trajectories.json"]
 
 
 def test_nonfinite_arrays_are_left_out_not_fatal(monkeypatch, strategies_file, tmp_path, capsys):
@@ -342,3 +349,86 @@ def test_the_io_side_never_imports_torch():
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_output_folder_is_checked_before_any_work(monkeypatch, strategies_file, tmp_path, capsys):
+    fake = install(monkeypatch, solved)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    _one_line_error(capsys, main(["solve", str(strategies_file), "-o", str(blocker / "out"), "-q"]),
+                    "a_file is a file")
+    _one_line_error(capsys, main(["solve", str(strategies_file), "-o", str(blocker), "-q"]), "not a folder")
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    _one_line_error(capsys, main(["solve", str(strategies_file), "-o", str(busy), "-q"]),
+                    "not an earlier cr-opt output", "--overwrite")
+    assert fake.calls == []  # refused before the solve ran
+    # --overwrite writes into it and leaves the user's file alone
+    assert main(["solve", str(strategies_file), "-o", str(busy), "--overwrite", "--no-gif", "-q"]) == 0
+    assert (busy / "notes.txt").read_text() == "mine" and (busy / "trajectories.json").exists()
+
+
+def test_a_read_only_folder_is_refused_at_once(monkeypatch, strategies_file, tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        probe = ro / "probe"
+        try:
+            probe.write_text("x")
+            probe.unlink()
+            pytest.skip("this user can write into a read-only folder (root)")
+        except OSError:
+            pass
+        fake = install(monkeypatch, solved)
+        _one_line_error(capsys, main(["solve", str(strategies_file), "-o", str(ro / "out"), "-q"]), "not writable")
+        assert fake.calls == []
+    finally:
+        ro.chmod(0o700)
+
+
+def test_an_earlier_output_is_reused_and_its_stale_files_removed(monkeypatch, strategies_file, tmp_path, capsys):
+    install(monkeypatch, solved)
+    out = tmp_path / "out"
+    assert main(["solve", str(strategies_file), "-o", str(out), "--car", "all", "--no-gif", "-q"]) == 0
+    assert (out / "progressive_car1.png").exists()
+    (out / "keep.txt").write_text("not ours")
+    assert main(["solve", str(strategies_file), "-o", str(out), "--no-figures", "--no-gif", "-q"]) == 0
+    assert "removed" in capsys.readouterr().out
+    # no stale figure beside the new trajectories; files that are not cr-opt outputs stay
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt", "summary.txt", "trajectories.json"]
+
+
+@pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
+def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path):
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "cr_opt", "solve", str(DATA / "opt_2v_conflict.json"), "-o", str(out),
+                        "--time-limit", "1.5", "--no-gif"], capture_output=True, text=True, timeout=120)
+    wall = time.monotonic() - t0
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "time limit" in r.stderr and r.stderr.count("\n") == 1
+    tr = load_trajectories(out / "trajectories.json")
+    assert tr.status.startswith("timeout:") and tr.vehicles and tr.verification is not None
+    assert (out / "snapshots.png").exists() and "status   timeout:" in (out / "summary.txt").read_text()
+    assert wall < 30  # the solve itself is cut at 1.5 s; the rest is start-up, verification and figures
+
+
+@pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
+def test_sigint_stops_the_solve_and_writes_what_it_has(tmp_path):
+    import signal
+
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "cr_opt", "solve", str(DATA / "opt_2v_conflict.json"), "-o",
+                          str(out), "--no-gif", "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    for line in p.stdout:  # interrupt once the single-car stages run
+        if "stage obca car 0" in line:
+            p.send_signal(signal.SIGINT)
+            break
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 1, stdout + stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr
+    tr = load_trajectories(out / "trajectories.json")
+    assert tr.status.startswith("interrupted:") and tr.vehicles

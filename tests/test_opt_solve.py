@@ -100,7 +100,53 @@ def test_a_failed_stage_still_returns_what_it_has():
     assert r.status.startswith("failed:") and not r.solved
     assert set(r.trajectories) == {0} and len(r.trajectories[0].t) > 10
     assert any(not rec.success for rec in r.stages)
-    assert r.status == "failed:guided"
+    # the status names the stage whose failure left no solution (the joint), the table every failure
+    assert r.status == "failed:joint"
+    assert [rec.name for rec in r.stages if not rec.success][:1] == ["guided"]
+    assert r.stage in ("bezier", "guided", "obca") and r.verification is not None and not r.verified
+
+
+def test_the_time_limit_stops_the_solve_with_its_best_so_far():
+    from cr_opt.budget import Budget
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    clock = {"t": 0.0}
+    budget = Budget(10.0, clock=lambda: clock["t"])
+    seen = []
+
+    def progress(msg):  # the clock jumps past the limit once the OBCA stage of car 0 has run
+        seen.append(msg)
+        if msg.startswith("stage obca car 0"):
+            clock["t"] = 11.0
+
+    r = solve(s, OptConfig(**CFG), progress=progress, budget=budget)
+    assert r.status == "timeout:obca" and not r.solved
+    assert r.stage == "guided" and set(r.trajectories) == {0, 1}  # the last stage every car passed
+    assert r.verification is not None  # the best trajectories are still verified
+    assert not any(rec.name == "joint" for rec in r.stages)
+    assert any("stopped (timeout)" in m for m in seen)
+
+
+def test_an_interrupt_stops_a_running_ipopt_solve():
+    import os
+    import signal
+    import threading
+
+    from cr_opt.budget import Budget, interrupt_on_signals
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    budget = Budget(None)
+
+    def progress(msg):  # a SIGTERM arrives while the joint stage is in IPOPT
+        if msg.startswith("stage joint_dual"):
+            threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGTERM)).start()
+
+    with interrupt_on_signals(budget):
+        r = solve(s, OptConfig(), progress=progress, budget=budget)
+    assert r.status == "interrupted:joint", r.status
+    joint = [rec for rec in r.stages if rec.name == "joint"]
+    assert joint and joint[-1].status == "Stopped_By_Budget" and joint[-1].extra["solve_seconds"] < 5
+    assert r.stage == "obca" and r.trajectories
 
 
 def test_bad_input_is_an_error_naming_the_field():

@@ -26,5 +26,6 @@ obstacle_margin: 0.75     # m, static blocks only where the warm start is closer
 refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
+time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best
 print_level: 0            # IPOPT print level
 ipopt: {}                 # extra IPOPT options, e.g. {mumps_pivtol: 1.0e-4}

@@ -5,14 +5,30 @@ for a solver failure (the status says so)."""
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
+from cr_opt.budget import Budget, SolverInterrupt
 from cr_opt.config import OptConfig
 
 INF = np.inf
+STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
+_BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
+
+
+@contextmanager
+def use_budget(budget: Budget | None) -> Iterator[None]:
+    """Every problem built inside gets ``budget`` (so the stage builders need not pass it along)."""
+    token = _BUDGET.set(budget)
+    try:
+        yield
+    finally:
+        _BUDGET.reset(token)
 
 
 def _full(value, shape: tuple[int, int]) -> np.ndarray:
@@ -71,8 +87,10 @@ class NLP:
 
     def build(self, config: OptConfig, warm: bool = False) -> Problem:
         """Make the IPOPT solver. ``warm``: the problem will get a primal-dual warm start (IPOPT's
-        warm_start_init_point, with small bound pushes and a small initial barrier parameter)."""
+        warm_start_init_point, with small bound pushes and a small initial barrier parameter). Under
+        :func:`use_budget`, IPOPT stops at the budget's deadline and a signal aborts the solve."""
         t0 = time.perf_counter()
+        budget = _BUDGET.get()
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*self._g) if self._g else ca.SX(0, 1)
         opts = config.ipopt_options()
@@ -80,6 +98,8 @@ class NLP:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                          "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
                          "ipopt.mu_init": 1e-4})
+        if budget is not None and np.isfinite(budget.remaining()):
+            opts["ipopt.max_wall_time"] = max(budget.remaining(), 1e-3)
         opts.update(_derivatives(x, self.f, self._g, g))
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
@@ -87,7 +107,7 @@ class NLP:
             return np.concatenate(parts) if parts else np.zeros(0)
 
         prob = Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
-                       cat(self._lbg), cat(self._ubg), dict(self.gblocks))
+                       cat(self._lbg), cat(self._ubg), dict(self.gblocks), budget=budget)
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
         prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
@@ -178,6 +198,7 @@ class Problem:
     build_seconds: float = 0.0  # modelling and nlpsol creation (the symbolic derivatives)
     lam_x0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    budget: Budget | None = field(repr=False, default=None)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -212,21 +233,34 @@ class Problem:
         return {k: x[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
 
     def solve(self) -> Solution:
+        """Run IPOPT from the initial point. A solve that the budget cuts short (its deadline, or a signal)
+        has the status ``STOPPED`` and is not a success."""
         t0 = time.perf_counter()
+        budget = self.budget
         try:
-            r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
-                            lam_x0=self.lam_x0, lam_g0=self.lam_g0)
+            if budget is not None and budget.reason:
+                raise SolverInterrupt(budget.reason)
+            if budget is None:
+                r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
+                                lam_x0=self.lam_x0, lam_g0=self.lam_g0)
+            else:
+                with budget.solver_call():
+                    r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
+                                    lam_x0=self.lam_x0, lam_g0=self.lam_g0)
             stats = self.solver.stats()
             status = str(stats.get("return_status", "unknown"))
             success = bool(stats.get("success", False))
+            if budget is not None and (budget.reason or status == "Maximum_WallTime_Exceeded"):
+                status, success = STOPPED, False
             iters = int(stats.get("iter_count", 0))
             x = np.asarray(r["x"]).ravel()
             f = float(r["f"])
             g = np.asarray(r["g"]).ravel()
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
             lx, lg = np.asarray(r["lam_x"]).ravel(), np.asarray(r["lam_g"]).ravel()
-        except RuntimeError as e:  # an evaluation error inside IPOPT: report, do not raise
-            status, success, iters, x = f"error: {e}"[:200], False, 0, self.x0.copy()
+        except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
+            status = STOPPED if budget is not None and budget.reason else f"error: {e}"[:200]
+            success, iters, x = False, 0, self.x0.copy()
             lx, lg = np.zeros(len(self.x0)), np.zeros(len(self.lbg))
             f, viol = float("nan"), float("inf")
         secs = time.perf_counter() - t0

@@ -1,0 +1,79 @@
+"""The time budget of a solve, and its interruption by SIGINT / SIGTERM.
+
+IPOPT gets the time that is left as its ``max_wall_time`` when each problem is built, so a solve ends at
+the deadline within one iteration. A signal sets the budget's flag; inside a solver call the handler also
+raises, which CasADi turns into an aborted IPOPT run (it checks Python's signals between iterations), so
+Ctrl-C stops a long joint solve at once instead of after it converges. Outside a solver call the flag is
+only read between stages: a handler never raises into code that is writing files.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+class SolverInterrupt(Exception):
+    """Raised by the signal handler inside a solver call; CasADi aborts IPOPT on it."""
+
+
+class Budget:
+    """Wall-clock budget (``seconds`` None: no limit) and the interrupt flag of one solve."""
+
+    def __init__(self, seconds: float | None = None, clock=time.monotonic):
+        if seconds is not None and not (isinstance(seconds, (int, float)) and seconds > 0):
+            raise ValueError(f"time limit: expected a positive number of seconds or None, got {seconds!r}")
+        self._clock = clock
+        self.start = clock()
+        self.seconds = None if seconds is None else float(seconds)
+        self.deadline = math.inf if seconds is None else self.start + float(seconds)
+        self.interrupted: str | None = None  # the signal's name, once one arrived
+        self._in_solver = False
+
+    def elapsed(self) -> float:
+        return self._clock() - self.start
+
+    def remaining(self) -> float:
+        return self.deadline - self._clock()
+
+    @property
+    def reason(self) -> str | None:
+        """Why the solve must stop now: ``interrupted``, ``timeout``, or None."""
+        if self.interrupted:
+            return "interrupted"
+        if self.remaining() <= 0:
+            return "timeout"
+        return None
+
+    def interrupt(self, why: str = "interrupt") -> None:
+        self.interrupted = self.interrupted or why
+        if self._in_solver:
+            raise SolverInterrupt(why)
+
+    @contextmanager
+    def solver_call(self) -> Iterator[None]:
+        self._in_solver = True
+        try:
+            yield
+        finally:
+            self._in_solver = False
+
+
+@contextmanager
+def interrupt_on_signals(budget: Budget, signals=(signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
+    """While inside, SIGINT and SIGTERM interrupt ``budget`` instead of killing the process (main thread
+    only; elsewhere nothing is installed)."""
+    old = {}
+    try:
+        for s in signals:
+            old[s] = signal.signal(s, lambda num, _frame: budget.interrupt(signal.Signals(num).name))
+    except ValueError:  # not the main thread: signals cannot be handled here
+        pass
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
