@@ -179,7 +179,8 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     try:
         strategies = make_strategies(cfg, rep)
         rep.run("check", ["cr_torchrl.planner.cli", "--check", str(strategies)])
-        rep.run("opt", ["cr_opt", "solve", str(strategies), "-o", str(rep.out), *cfg.opt])
+        # the report folder holds the strategies and logs too: cr-opt writes its files beside them
+        rep.run("opt", ["cr_opt", "solve", str(strategies), "-o", str(rep.out), "--overwrite", *cfg.opt])
     except StageFailed as e:
         rep.failed = e
     except Exception as e:  # a bad file or option: report it as the failing stage, keep what exists
