@@ -12,7 +12,7 @@ from cr_opt.strategies import Strategies, write_strategies
 from cr_torchrl.planner import check_strategies, plan
 from cr_torchrl.planner.cli import main
 
-PLAIN = {"no_handover": False, "body_clearance": 0.0}
+PLAIN = {"rules": "plain"}
 
 
 def P(f, b):
@@ -140,14 +140,40 @@ def test_stay_car_is_an_obstacle_and_leave_car_is_gone():
 def test_options_no_handover_and_clearance(plan_4v):
     assert check_strategies(plan_4v).ok  # the plain rules
     rep = check_strategies(plan_4v, no_handover=True)
-    assert not rep.ok and "no_handover" in rep.reason
-    rep = check_strategies(plan_4v, body_clearance=0.3)
-    assert not rep.ok and "clearance 0.3" in rep.reason and rep.step >= 1
-    opts = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.0}
+    assert not rep.ok and "held before the step (no handover)" in rep.reason
+    assert check_strategies(plan_4v, body_clearance=1.0).ok  # its cars never come within 1 m ...
+    rep = check_strategies(plan_4v, body_clearance=0.3, obstacle_clearance=0.3)  # ... but near the obstacles
+    assert not rep.ok and "from an obstacle, below the obstacle clearance 0.3 m" in rep.reason and rep.step >= 1
+    # two lanes: car 0 parks (stay), then car 1 drives up to it: 0.9 m apart along x and 0.7 m across
+    rows = ["......", "......"]
+    cars = [((1, 0), (0, 0), (2, 0), (1, 0), "stay"), ((4, 1), (5, 1), (3, 1), (4, 1))]
+    s = strategies(rows, cars, [[((1, 0), (0, 0)), ((2, 0), (1, 0))],
+                                [((4, 1), (5, 1)), ((4, 1), (5, 1)), ((3, 1), (4, 1))]])
+    assert check_strategies(s).ok and check_strategies(s, body_clearance=1.1).ok
+    rep = check_strategies(s, body_clearance=1.2)
+    assert not rep.ok and (rep.car, rep.step) == (1, 2)  # the moving car, not the parked one
+    assert "its body comes 1.140 m from the body of car 0, below the body clearance 1.2 m" in rep.reason
+    opts = {"rules": "body", "obstacle_clearance": 0.0}
     strict = plan("parking_4v", **opts).strategies
     assert check_strategies(strict, **opts).ok
-    rep = check_strategies(strict, no_handover=True, body_clearance=0.3)  # 0.3 m to the obstacles too
-    assert not rep.ok and "from an obstacle" in rep.reason
+    rep = check_strategies(strict, rules="body", obstacle_clearance=0.3)  # 0.3 m to the obstacles too
+    assert not rep.ok and "m from an obstacle, below the obstacle clearance 0.3 m" in rep.reason
+
+
+def test_body_rules_refuse_what_plain_allows(plan_4v, tmp_path, capsys):
+    """The plain optimum of parking_4v hands a cell over and brings bodies too close: the body rules say
+    which car, which step and which rule; the CLI's flags are the same rules."""
+    rep = check_strategies(plan_4v, rules="body")
+    assert not rep.ok and rep.step >= 1 and ("no handover" in rep.reason or "body clearance" in rep.reason)
+    path = write_strategies(tmp_path / "plain.json", plan_4v)
+    assert main(["--check", str(path)]) == 0  # --check defaults to the plain rules
+    assert main(["--check", str(path), "--rules", "body"]) == 1
+    out = capsys.readouterr().out
+    assert f"car {rep.car}, step {rep.step}" in out and '"rules": "body"' in out
+    assert main(["--check", str(path), "--no-handover", "--body-clearance", "0.3", "--obstacle-clearance",
+                 "0.05"]) == 1
+    assert main(["--check", str(path), "--body-clearance", "x"]) == 2
+    assert "--body-clearance: expected a distance" in capsys.readouterr().err
 
 
 def test_check_takes_a_path_or_a_dict(tmp_path, plan_2v):

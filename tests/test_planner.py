@@ -12,14 +12,14 @@ from grid_helpers import small_scenario
 
 from cr_opt.scenario import load_scenario
 from cr_opt.strategies import load_strategies
-from cr_torchrl.grid.rules import N_ACTIONS, GridCore
+from cr_torchrl.grid.rules import BODY, N_ACTIONS, GridCore, make_rules
 from cr_torchrl.planner import check_strategies, plan
 from cr_torchrl.planner.cli import main
-from cr_torchrl.planner.search import STEP_COST, JointSearch, handover
+from cr_torchrl.planner.search import STEP_COST, JointSearch
 
-PLAIN = {"no_handover": False, "body_clearance": 0.0, "obstacle_clearance": 0.0}
-DEFAULTS = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05}
-STRICT = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.3}  # a harder search
+PLAIN = {"rules": "plain"}
+DEFAULTS = {"rules": "body"}
+STRICT = {"rules": "body", "obstacle_clearance": 0.3}  # a harder search
 
 
 def scenario(rows, cars):
@@ -57,8 +57,9 @@ def test_parking_plans_are_optimal_and_replay_valid(parking_plans, n, label):
 def test_parking_4v_makespans(parking_plans):
     # the plain grid rules: the paper's 7 steps (car 0 needs 7 moves alone, so 7 is also a lower bound)
     assert parking_plans[4, "plain"].makespan == 7
-    # the defaults (no handover, 0.3 m between car bodies, 0.05 m to the obstacles) cost nothing ...
+    # the body rules (no handover, 0.3 m between car bodies, 0.05 m to the obstacles) cost nothing ...
     assert parking_plans[4, "default"].makespan == 7
+    assert parking_plans[4, "default"].strategies.source["options"]["rules"] == "body"
     # ... but 0.3 m to the obstacles too does: every diagonal slot entry is only 0.23 m from the parked cars
     r = plan("parking_4v", **STRICT)
     assert r.optimal and r.makespan == 10
@@ -123,8 +124,26 @@ TINY_CARS = [((2, 0), (1, 1), (2, 2), (2, 1), "stay"),
              ((3, 1), (3, 0), (3, 1), (2, 0), "leave")]
 
 
+def handover(front0, back0, front1, back1, moving) -> np.ndarray:
+    """[B]: some car enters a cell that another car leaves in the same step (an oracle written apart from
+    the core's, cell sets by brute force)."""
+    out = np.zeros(len(front0), bool)
+    for b in range(len(front0)):
+        for i in np.nonzero(moving[b])[0]:
+            entered = {tuple(front1[b, i]), tuple(back1[b, i])} - {tuple(front0[b, i]), tuple(back0[b, i])}
+            for j in range(front0.shape[1]):
+                left = {tuple(front0[b, j]), tuple(back0[b, j])} - {tuple(front1[b, j]), tuple(back1[b, j])}
+                out[b] |= j != i and bool(entered & left)
+    return out
+
+
 def no_handover_filter(batch, res, joint):
-    return ~handover(batch.front, batch.back, res.state.front, res.state.back, res.active & (joint != 0))
+    ok = ~(res.collided | res.bounced).any(-1)  # only the collision-free rows need the oracle
+    out = np.zeros(len(ok), bool)
+    rows = np.nonzero(ok)[0]
+    out[rows] = ~handover(batch.front[rows], batch.back[rows], res.state.front[rows], res.state.back[rows],
+                          (res.active & (joint != 0))[rows])
+    return out
 
 
 def test_optimal_cost_matches_brute_force_on_a_small_scenario():
@@ -135,7 +154,7 @@ def test_optimal_cost_matches_brute_force_on_a_small_scenario():
     assert check_strategies(r.strategies).ok
     # no handover costs this one a step
     assert brute_force(sc, no_handover_filter) == (8, 10)
-    r = plan(sc, no_handover=True, body_clearance=0.0, obstacle_clearance=0.0)
+    r = plan(sc, rules="plain", no_handover=True)
     assert r.optimal and (r.makespan, r.total_moves) == (8, 10)
     assert check_strategies(r.strategies, no_handover=True).ok
 
@@ -168,7 +187,7 @@ def test_random_small_scenarios_match_brute_force():
     statuses = set()
     for _ in range(6):
         sc = scenario(TINY_MAP, random_cars(rng, free, 3))
-        for opts, filt in ((PLAIN, None), ({"no_handover": True, "body_clearance": 0.0}, no_handover_filter)):
+        for opts, filt in ((PLAIN, None), ({"rules": "plain", "no_handover": True}, no_handover_filter)):
             want = brute_force(sc, filt)
             for expansion in ("joint", "od"):
                 r = plan(sc, time_budget_s=10, expansion=expansion, **opts)
@@ -176,7 +195,7 @@ def test_random_small_scenarios_match_brute_force():
                 assert r.status in ("optimal", "no_solution")
                 assert ((r.makespan, r.total_moves) if r.found else None) == want, expansion
                 if r.found:
-                    assert check_strategies(r.strategies, no_handover=opts["no_handover"]).ok
+                    assert check_strategies(r.strategies, **opts).ok
 
 
 def test_parking_2v_makespan_matches_brute_force(parking_plans):
@@ -240,7 +259,7 @@ def test_prioritized_fallback_gives_a_valid_plan(n):
     r = plan(f"parking_{n}v", node_budget=10, **PLAIN)
     assert r.status == "feasible" and r.makespan >= 7
     assert check_strategies(r.strategies).ok
-    js = JointSearch(load_scenario(f"parking_{n}v"), **STRICT)
+    js = JointSearch(load_scenario(f"parking_{n}v"), rules=make_rules(**STRICT))
     from cr_torchrl.planner.prioritized import prioritized
 
     got = prioritized(js, deadline=time.monotonic() + 30)
@@ -251,14 +270,15 @@ def test_prioritized_fallback_gives_a_valid_plan(n):
 def test_start_breaking_the_clearance_is_reported():
     # two cars side by side in neighbouring lanes: 2.5 - 1.8 = 0.7 m apart
     sc = scenario(["....", "...."], [((1, 0), (0, 0), (3, 0), (2, 0)), ((1, 1), (0, 1), (3, 1), (2, 1))])
-    r = plan(sc, no_handover=False, body_clearance=1.0, obstacle_clearance=0.0)
-    assert r.status == "no_solution" and "start 0.70 m apart" in r.reason
+    r = plan(sc, rules="plain", body_clearance=1.0)
+    assert r.status == "no_solution"
+    assert "car 0 at its start: body 0.700 m from the body of car 1, below the body clearance 1 m" in r.reason
 
 
 # -- the search's pieces -------------------------------------------------------------------------------
 def test_expansion_keeps_exactly_the_collision_free_joint_moves():
     sc = load_scenario("parking_2v")
-    js = JointSearch(sc, no_handover=False, body_clearance=0.0)
+    js = JointSearch(sc, rules="plain")
     rows, child, moves = js.expand(js.start[None])
     core = GridCore(sc)
     joint = np.array(list(itertools.product(range(N_ACTIONS), repeat=2)))
@@ -278,12 +298,17 @@ def test_operator_decomposition_agrees_on_parking_3v():
 
 
 def test_handover_rule():
+    core = GridCore(small_scenario(["......"], [((2, 0), (1, 0), (5, 0), (4, 0)), ((4, 0), (3, 0), (5, 0), (4, 0))]))
     f0, b0 = np.array([[[2, 0], [4, 0]]]), np.array([[[1, 0], [3, 0]]])  # car 1 ahead of car 0, both +x
     f1, b1 = np.array([[[3, 0], [5, 0]]]), np.array([[[2, 0], [4, 0]]])  # both move forward one cell
-    both = np.array([[True, True]])
-    assert handover(f0, b0, f1, b1, both)[0]  # car 0 enters (3, 0), which car 1 leaves
+    both, present = np.array([[True, True]]), np.ones((1, 2), bool)
+    hit = core.handover(f0, b0, f1, b1, present, both)[0]
+    assert hit.tolist() == [[False, True], [False, False]]  # car 0 enters (3, 0), which car 1 held
+    assert handover(f0, b0, f1, b1, both)[0]  # the tests' oracle agrees
     f1s, b1s = np.array([[[2, 0], [5, 0]]]), np.array([[[1, 0], [4, 0]]])  # car 0 waits
-    assert not handover(f0, b0, f1s, b1s, np.array([[False, True]]))[0]
+    assert not core.handover(f0, b0, f1s, b1s, present, np.array([[False, True]])).any()
+    # both back up: now car 1 (backing) enters (3, 0), which car 0 held
+    assert core.handover(f1, b1, f0, b0, present, both)[0].tolist() == [[False, False], [True, False]]
 
 
 def test_step_cost_orders_makespan_first():
@@ -296,8 +321,8 @@ def test_cli_writes_strategies_and_strip(tmp_path, capsys):
     assert main(["--scenario", "parking_2v", "-o", str(out)]) == 0
     s = load_strategies(out)
     assert s.source["kind"] == "planner" and s.source["optimal"] is True
-    assert s.source["options"] == {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05,
-                                   "time_budget_s": 60.0, "node_budget": 2_000_000}
+    assert s.source["options"] == {**BODY.to_dict(), "time_budget_s": 60.0, "node_budget": 2_000_000}
+    assert s.source["options"]["rules"] == "body" and s.source["options"]["no_handover"] is True
     png = tmp_path / "s.png"
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = capsys.readouterr().out

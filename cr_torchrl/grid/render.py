@@ -1,11 +1,13 @@
 """Ego-coloured RGB observations, written once as a batched numpy renderer.
 
 Each car sees the whole lot (shared/reference/parking_4v.md, section 4): walls blue, free space black,
-itself orange, the other cars on the map in cyan, white, pink (then lime) by their order among the cars
-on the map. Goals of cars still driving are discs of half a cell in the owner's colours, drawn only on
-cells free of cars. At 4 pixels per cell and more the disc leaves the cell corners black; below that a
-disc would fill the whole cell, so the goal is drawn as a checkerboard instead, which still tells a car
-(a filled cell) from a goal.
+itself orange, the other cars on the map in cyan, white, pink (the paper's), then lime, sky blue, violet
+and green, by their order among the cars on the map: colours for 8 cars. Every palette colour (free,
+wall, each slot's front and back) is at least 66 apart from every other in RGB, and each cell is drawn in
+one flat colour, so the colours stay apart at the training resolution (2 px per cell). Goals of cars still
+driving are discs of half a cell in the owner's colours, drawn only on cells free of cars. At 4 pixels per
+cell and more the disc leaves the cell corners black; below that a disc would fill the whole cell, so the
+goal is drawn as a checkerboard instead, which still tells a car (a filled cell) from a goal.
 """
 
 from __future__ import annotations
@@ -16,13 +18,16 @@ from cr_torchrl.grid.rules import GridCore, GridState
 
 FREE_RGB = (0, 0, 0)
 WALL_RGB = (0, 0, 255)
-# (front, back) per colour slot; slot 0 is always the ego car
+# (front, back) per colour slot; slot 0 is always the ego car; the first four are the paper's
 SLOT_RGB = (
     ((255, 119, 0), (128, 60, 0)),  # orange
     ((0, 255, 212), (0, 140, 117)),  # cyan
     ((255, 255, 255), (128, 128, 128)),  # white
     ((255, 0, 149), (128, 0, 74)),  # pink
     ((200, 255, 0), (100, 128, 0)),  # lime
+    ((0, 150, 255), (0, 75, 128)),  # sky blue
+    ((170, 80, 255), (85, 40, 128)),  # violet
+    ((0, 190, 60), (0, 95, 30)),  # green
 )
 MAX_CARS = len(SLOT_RGB)
 

@@ -22,11 +22,33 @@ Rules (shared/reference/parking_4v.md, section 3), per step, for every car that 
    between the midpoints of the front and back cells, as in the authors' code).
 6. The episode truncates after ``max_steps`` steps.
 7. A car that arrived under ``leave`` disappears; under ``stay`` it remains an obstacle.
+
+``rules="plain"`` is exactly the above (the paper's rules). ``rules="body"`` (:class:`Rules`) adds what real
+car bodies need, each check a table lookup at step time (the tables, :mod:`cr_torchrl.grid.body`, are built
+once per scenario and cached). A car's body is ``VehicleParams.body_box`` at ``Scenario.nominal_pose``:
+
+- in step 1, a move whose new pose puts the body closer than ``obstacle_clearance`` (default 0.05 m) to
+  an obstacle polygon (the scenario's, or those derived from its walls), or whose body swept along the
+  move (the move check: the Bezier interpolation ``cr_opt`` starts from, sampled every 0.1 m) comes closer
+  than ``move_clearance`` to one, is refused like a move into a wall: it is not made and the car
+  gets ``r_c``. It concerns the car alone, so it is the car's own fault whatever the others do.
+- in step 2, two more kinds of collision, each marking (``r_c``, bounce-back) only the cars that moved:
+  ``no_handover``, a car enters a cell that another car on the map held before the step (the entering
+  car is marked, not the one that left), and ``body_clearance`` (default 0.3 m), two bodies on the map
+  closer than that (every moving car of such a pair is marked; a car that stopped, or is parked, is not).
+  A ``leave`` car counts at its arrival step and is gone after it.
+- step 4's extra pass checks the body clearance too (a handover cannot newly arise there: it depends only
+  on the cells before the step and the unmarked cars' new cells, which the pass does not change).
+
+Each check can be set on its own (``Rules(no_handover=..., body_clearance=..., ...)``, ``None`` switches a
+clearance off); the planner and the replay check use the same rules through this core.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +69,72 @@ for _k, (_dx, _dy) in enumerate(DIRS):
     _HEADING_LUT[_dx + 1, _dy + 1] = _k
 
 DISTANCES = ("frobenius", "center")
+RULES = ("plain", "body")
+
+
+@dataclass(frozen=True)
+class Rules:
+    """The body checks on top of the plain grid rules (module doc). A clearance of ``None`` is off; a
+    number (metres, >= 0) is on, 0 meaning only that the bodies may not overlap. ``Rules()`` is ``plain``."""
+
+    no_handover: bool = False
+    body_clearance: float | None = None  # car to car, at the nominal poses
+    obstacle_clearance: float | None = None  # car to obstacle, at the nominal poses
+    move_clearance: float | None = None  # car swept along the move to obstacle (the move check)
+
+    def __post_init__(self):
+        for name in ("body_clearance", "obstacle_clearance", "move_clearance"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                      and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a distance >= 0 in metres (or None: off), got {v!r}")
+            if v is not None:
+                object.__setattr__(self, name, float(v))
+        object.__setattr__(self, "no_handover", bool(self.no_handover))
+
+    @property
+    def active(self) -> bool:
+        """Any check beyond the plain rules."""
+        return self.no_handover or self.bodies
+
+    @property
+    def bodies(self) -> bool:
+        """Any check that needs the body tables."""
+        return any(v is not None for v in (self.body_clearance, self.obstacle_clearance, self.move_clearance))
+
+    @property
+    def name(self) -> str:
+        """``plain``, ``body`` (the defaults), or ``custom``."""
+        return "plain" if self == PLAIN else "body" if self == BODY else "custom"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rules": self.name, "no_handover": self.no_handover, "body_clearance": self.body_clearance,
+                "obstacle_clearance": self.obstacle_clearance, "move_clearance": self.move_clearance}
+
+
+PLAIN = Rules()
+BODY = Rules(no_handover=True, body_clearance=0.3, obstacle_clearance=0.05, move_clearance=None)
+_UNSET: Any = object()
+
+
+def make_rules(rules: str | Rules = "plain", *, no_handover: bool | None = None, body_clearance: Any = _UNSET,
+               obstacle_clearance: Any = _UNSET, move_clearance: Any = _UNSET) -> Rules:
+    """``rules`` (``"plain"``, ``"body"`` or a :class:`Rules`) with some checks set on their own: a keyword
+    left out keeps the preset's value; for the clearances ``None`` switches that check off."""
+    if isinstance(rules, str):
+        if rules not in RULES:
+            raise ValueError(f"rules: unknown value {rules!r}; use one of {RULES}")
+        rules = PLAIN if rules == "plain" else BODY
+    elif not isinstance(rules, Rules):
+        raise ValueError(f"rules: expected one of {RULES} or a Rules, got {rules!r}")
+    kw: dict[str, Any] = {}
+    if no_handover is not None:
+        kw["no_handover"] = no_handover
+    for name, v in (("body_clearance", body_clearance), ("obstacle_clearance", obstacle_clearance),
+                    ("move_clearance", move_clearance)):
+        if v is not _UNSET:
+            kw[name] = v
+    return replace(rules, **kw) if kw else rules
 
 
 def reverse_action(a):
@@ -132,28 +220,80 @@ class StepResult:
 class GridCore:
     """The rules for one scenario, applied to a batch of independent copies."""
 
-    def __init__(self, scenario: Scenario, rewards: Rewards | None = None, max_steps: int = 500):
+    def __init__(self, scenario: Scenario, rewards: Rewards | None = None, max_steps: int = 500,
+                 rules: str | Rules = "plain"):
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}")
         self.scenario = scenario
         self.rewards = rewards or Rewards()
         self.max_steps = int(max_steps)
+        self.rules = make_rules(rules)
         self.n = scenario.n_vehicles
         self.W, self.H = scenario.width, scenario.height
         walls = np.ones((self.W + 2, self.H + 2), dtype=bool)  # a ring of wall stands for "off the map"
         walls[1:-1, 1:-1] = np.array(scenario.wall_grid(), dtype=bool)
         self._walls_flat = walls.reshape(-1)
-        self.start_front = np.array([v.start.front for v in scenario.vehicles], dtype=np.int64)
-        self.start_back = np.array([v.start.back for v in scenario.vehicles], dtype=np.int64)
-        self.goal_front = np.array([v.goal.front for v in scenario.vehicles], dtype=np.int64)
-        self.goal_back = np.array([v.goal.back for v in scenario.vehicles], dtype=np.int64)
+        self.start_front = np.array([v.start.front for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
+        self.start_back = np.array([v.start.back for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
+        self.goal_front = np.array([v.goal.front for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
+        self.goal_back = np.array([v.goal.back for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
         self.stay = np.array([v.on_arrival == "stay" for v in scenario.vehicles], dtype=bool)
         self._eye = np.eye(self.n, dtype=bool)
+        self.tables = None
+        self._alone_ok = self._close = None
+        if self.rules.bodies:
+            self._build_body_lookups()
+
+    def _build_body_lookups(self) -> None:
+        """Boolean lookups of the body checks from the (cached) exact distance tables."""
+        from cr_torchrl.grid.body import body_tables
+
+        r = self.rules
+        self.tables = t = body_tables(self.scenario, r.body_clearance or 0.0, max(r.obstacle_clearance or 0.0,
+                                      r.move_clearance or 0.0), r.move_clearance is not None)
+        if r.body_clearance is not None:
+            # close[hi * 8 + hj, code_j - code_i + off]: bodies too close, with code = x * M + y of the back
+            # cell; M > 2 H makes the offset unique, and offsets beyond the pair table's reach are never close
+            R = t.R
+            self._M = M = 2 * self.H + 1
+            span = (self.W - 1) * M + (self.H - 1)
+            self._off = span
+            close = np.zeros((64, 2 * span + 1), dtype=bool)
+            dx, dy = np.meshgrid(np.arange(-R, R + 1), np.arange(-R, R + 1), indexing="ij")
+            dx, dy = dx.reshape(-1), dy.reshape(-1)
+            fits = (np.abs(dx) <= self.W - 1) & (np.abs(dy) <= self.H - 1)
+            dx, dy = dx[fits], dy[fits]
+            near = (t.pair < r.body_clearance).reshape(64, 2 * R + 1, 2 * R + 1)[:, dx + R, dy + R]
+            close[:, dx * M + dy + span] = near
+            self._close = close
+        # alone_ok[pose, action]: the obstacle rule at the pose the move ends in, and the move check
+        if r.obstacle_clearance is None and r.move_clearance is None:
+            return
+        n_pose = len(t.obstacle)
+        pid = np.arange(n_pose)
+        h, cell = pid % 8, pid // 8
+        back = np.stack([cell // (self.H + 2) - 1, cell % (self.H + 2) - 1], -1)
+        front = back + DIRS[h]
+        ok = np.ones((n_pose, N_ACTIONS), dtype=bool)
+        for a in range(1, N_ACTIONS):
+            if r.obstacle_clearance is not None:
+                nf, nb = apply_action(front, back, np.full(n_pose, a))
+                inside = ((nb >= -1) & (nb <= [self.W, self.H])).all(-1)
+                tid = np.where(inside, self._pose_id(np.clip(nf, -1, [self.W, self.H]),
+                                                     np.clip(nb, -1, [self.W, self.H])), 0)
+                ok[:, a] = ~inside | (t.obstacle[tid] >= r.obstacle_clearance)
+            if r.move_clearance is not None:
+                ok[:, a] &= t.swept[:, a] >= r.move_clearance
+        self._alone_ok = ok
 
     # -- helpers ---------------------------------------------------------------------------------------
     def _cid(self, cell: np.ndarray) -> np.ndarray:
         """Flat index into the padded wall grid; valid for cells at most one off the map."""
         return (cell[..., 0] + 1) * (self.H + 2) + (cell[..., 1] + 1)
+
+    def _pose_id(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+        """Pose id of the body tables: padded back-cell id * 8 + heading."""
+        return self._cid(back) * 8 + heading_index(front, back)
 
     def wall(self, cell: np.ndarray) -> np.ndarray:
         c = np.clip(cell, -1, [self.W, self.H])
@@ -187,6 +327,33 @@ class GridCore:
         walled = self._walls_flat[c1] & self._walls_flat[c2]
         return shared | (diag & (crossed | walled))
 
+    def too_close(self, front: np.ndarray, back: np.ndarray, present: np.ndarray) -> np.ndarray:
+        """[B, n, n]: the bodies of cars i and j (both on the map) are closer than the body clearance."""
+        if self._close is None:
+            return np.zeros(front.shape[:2] + (self.n,), dtype=bool)
+        h = heading_index(front, back)
+        code = back[..., 0] * self._M + back[..., 1]
+        near = self._close[h[:, :, None] * 8 + h[:, None, :], code[:, None, :] - code[:, :, None] + self._off]
+        return near & present[:, None, :] & present[:, :, None] & ~self._eye
+
+    def handover(self, front0: np.ndarray, back0: np.ndarray, front: np.ndarray, back: np.ndarray,
+                 present: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """[B, n, n]: moving car i enters a cell that car j, on the map, held before the step."""
+        # a move enters exactly one cell: the new front going forward (the new back is the old front),
+        # the new back going backward
+        fwd = (back == front0).all(-1)
+        enter = self._cid(np.where(fwd[..., None], front, back))[:, :, None]
+        of, ob = self._cid(front0)[:, None, :], self._cid(back0)[:, None, :]
+        hit = (enter == of) | (enter == ob)
+        return hit & moving[:, :, None] & present[:, None, :] & ~self._eye
+
+    def alone_refused(self, front: np.ndarray, back: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """[...]: the move of ``action`` from (front, back) breaks the obstacle rule or the move check
+        (off the map or into a wall is the wall rule's, not this)."""
+        if self._alone_ok is None:
+            return np.zeros(np.shape(action), dtype=bool)
+        return ~self._alone_ok[self._pose_id(front, back), action]
+
     def distance(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
         if self.rewards.metric == "frobenius":
             d2 = ((front - self.goal_front) ** 2).sum(-1) + ((back - self.goal_back) ** 2).sum(-1)
@@ -199,6 +366,17 @@ class GridCore:
         return (front == self.goal_front).all(-1) & (back == self.goal_back).all(-1)
 
     # -- the step --------------------------------------------------------------------------------------
+    def _moved(self, state: GridState, act: np.ndarray):
+        """Step 1: the cells after every car applied its action, and which moves were refused."""
+        front, back = state.front, state.back
+        nf, nb = self.apply(front, back, act)
+        moving = act != STOP
+        blocked = moving & (self.wall(nf) | self.wall(nb))
+        if self._alone_ok is not None:
+            blocked |= moving & self.alone_refused(front, back, act)
+        keep = blocked[..., None]
+        return np.where(keep, front, nf), np.where(keep, back, nb), moving, blocked
+
     def step(self, state: GridState, action: np.ndarray) -> StepResult:
         """One simultaneous step of every copy. Actions of cars that are not driving are ignored."""
         r = self.rewards
@@ -211,16 +389,17 @@ class GridCore:
         act = np.where(active, action, STOP)
         front, back = state.front, state.back
 
-        # 1. kinematics; moves into walls are not made
-        nf, nb = self.apply(front, back, act)
-        moving = act != STOP
-        blocked = moving & (self.wall(nf) | self.wall(nb))
-        keep = blocked[..., None]
-        nf, nb = np.where(keep, front, nf), np.where(keep, back, nb)
+        # 1. kinematics; moves into walls (and, under body rules, into or past obstacles) are not made
+        nf, nb, moving, blocked = self._moved(state, act)
 
         # 2. stop / collision / goal, on the configuration after everyone moved
         check = active & moving
-        marked = check & self.colliding(nf, nb, state.present)
+        hit = self.colliding(nf, nb, state.present)
+        if self._close is not None:
+            hit |= self.too_close(nf, nb, state.present).any(-1)
+        if self.rules.no_handover:
+            hit |= self.handover(front, back, nf, nb, state.present, check).any(-1)
+        marked = check & hit
         reached = check & ~marked & self.at_goal(nf, nb)
 
         # 3. marked cars bounce back
@@ -228,7 +407,10 @@ class GridCore:
         # 4. one more pass over the unmarked moving cars (only a bounce can create a new overlap)
         second = np.zeros_like(marked)
         if marked.any():
-            second = check & ~marked & self.colliding(nf, nb, state.present)
+            hit = self.colliding(nf, nb, state.present)
+            if self._close is not None:
+                hit |= self.too_close(nf, nb, state.present).any(-1)
+            second = check & ~marked & hit
             nf, nb = np.where(second[..., None], front, nf), np.where(second[..., None], back, nb)
             reached &= ~second
 
@@ -246,3 +428,80 @@ class GridCore:
                         done=done, present=present, t=t)
         return StepResult(state=new, reward=reward, terminated=reached, truncated=truncated,
                           collided=blocked | marked, bounced=marked | second, active=active)
+
+    # -- diagnostics (not used by the step) ----------------------------------------------------------
+    def car_label(self, j: int) -> str:
+        return f"car {self.scenario.vehicles[j].id}"
+
+    def pose_problem(self, front: np.ndarray, back: np.ndarray, present: np.ndarray) -> tuple[int, str] | None:
+        """The first body rule that one configuration ([n, 2] cells, [n] on the map) breaks: (car index,
+        reason), or None. Used for start states and for reports."""
+        if self.tables is None:
+            return None
+        r, t = self.rules, self.tables
+        pid = self._pose_id(front, back)
+        if r.obstacle_clearance is not None:
+            for i in np.nonzero(present)[0]:
+                d = t.obstacle[pid[i]]
+                if d < r.obstacle_clearance:
+                    return int(i), (f"body {d:.3f} m from an obstacle, below the obstacle clearance "
+                                    f"{r.obstacle_clearance:g} m")
+        if self._close is not None:
+            close = self.too_close(front[None], back[None], present[None])[0]
+            for i, j in zip(*np.nonzero(np.triu(close))):
+                d = self.pair_distance(front[i], back[i], front[j], back[j])
+                return int(i), (f"body {d:.3f} m from the body of {self.car_label(j)}, below the body clearance "
+                                f"{r.body_clearance:g} m")
+        return None
+
+    def pair_distance(self, front_i, back_i, front_j, back_j) -> float:
+        """Exact body distance of two poses (+inf beyond the pair table's reach)."""
+        t = self.tables
+        return float(t.pair_distance(np.asarray(back_i), heading_index(np.asarray(front_i), np.asarray(back_i)),
+                                     np.asarray(back_j), heading_index(np.asarray(front_j), np.asarray(back_j))))
+
+    def explain(self, state: GridState, action: np.ndarray, car: int) -> str:
+        """Why ``car`` of copy 0 was penalised or bounced by ``step(state, action)`` (for reports)."""
+        s = state.index(slice(0, 1))
+        act = np.where(~s.done & (s.t < self.max_steps)[:, None], np.asarray(action)[:1], STOP)
+        front, back = s.front, s.back
+        raw_f, raw_b = self.apply(front, back, act)
+        k = car
+        if act[0, k] != STOP and (self.wall(raw_f[0, k]) or self.wall(raw_b[0, k])):
+            return "drives into a wall or off the map"
+        r, t = self.rules, self.tables
+        if act[0, k] != STOP and self.alone_refused(front[0, k], back[0, k], act[0, k]):
+            d = t.obstacle[self._pose_id(raw_f[0, k], raw_b[0, k])]
+            if r.obstacle_clearance is not None and d < r.obstacle_clearance:
+                return (f"its body at the new pose would be {d:.3f} m from an obstacle, below the obstacle "
+                        f"clearance {r.obstacle_clearance:g} m")
+            d = t.swept[self._pose_id(front[0, k], back[0, k]), act[0, k]]
+            return (f"its body swept along the move comes {d:.3f} m from an obstacle, below the move "
+                    f"clearance {r.move_clearance:g} m (the move check)")
+        nf, nb, moving, _ = self._moved(s, act)
+        p = s.present[0]
+        mine = {tuple(nf[0, k]), tuple(nb[0, k])}
+        for j in range(self.n):
+            if j != k and p[j] and mine & {tuple(nf[0, j]), tuple(nb[0, j])}:
+                return f"collides with {self.car_label(j)} (a shared cell)"
+        f, b = nf[0, k], nb[0, k]
+        if f[0] != b[0] and f[1] != b[1]:
+            other = {(int(f[0]), int(b[1])), (int(b[0]), int(f[1]))}
+            for j in range(self.n):
+                if j != k and p[j] and {tuple(nf[0, j]), tuple(nb[0, j])} == other:
+                    return f"crosses {self.car_label(j)} diagonally (X-crossing)"
+            if all(self.wall(np.array(c)) for c in other):
+                return "squeezes diagonally between two walls"
+        check = moving & ~s.done
+        if r.no_handover:
+            ho = self.handover(front, back, nf, nb, s.present, check)[0, k]
+            if ho.any():
+                return f"enters a cell that {self.car_label(int(np.argmax(ho)))} held before the step (no handover)"
+        if self._close is not None:
+            close = self.too_close(nf, nb, s.present)[0, k]
+            if close.any():
+                j = int(np.argmax(close))
+                d = self.pair_distance(nf[0, k], nb[0, k], nf[0, j], nb[0, j])
+                return (f"its body comes {d:.3f} m from the body of {self.car_label(j)}, below the body "
+                        f"clearance {r.body_clearance:g} m")
+        return "is bounced back (a collision of another car)"

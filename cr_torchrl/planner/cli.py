@@ -1,11 +1,18 @@
 """``cr-plan``: search-based strategies for a scenario, or the replay check of a strategies file.
 
-    cr-plan --scenario parking_4v -o strategies.json [--allow-handover] [--body-clearance 0.3] [--budget 60]
-    cr-plan --check strategies.json [--no-handover] [--body-clearance 0.3]
+    cr-plan --scenario parking_4v -o strategies.json [--rules body|plain] [--budget 60] [--nodes N]
+    cr-plan --check strategies.json [--rules plain|body] [--no-handover] [--body-clearance 0.3] ...
+
+Both use the grid core's rules (``cr_torchrl.grid.rules.Rules``). ``--rules body`` (the default when
+planning): no handover, 0.3 m between the car bodies at their nominal poses, 0.05 m from the bodies to the
+obstacles, and the move check (the body swept along each move keeps 0.05 m from the obstacles).
+``--rules plain`` (the default when checking): the paper's grid rules. ``--no-handover``/``--allow-handover``,
+``--body-clearance``, ``--obstacle-clearance`` and ``--move-clearance`` (a distance in metres, or ``off``)
+set single checks on top of either, so ``--check FILE --no-handover --body-clearance 0.3
+--obstacle-clearance 0.05`` is the body rules without the move check.
 
 Planning: exit 0 with a plan (proven optimal or not, as printed), 1 when there is no plan (proven
-impossible, or none found within the budget), 2 on bad input. The no-handover rule and the body clearance
-are on by default when planning and off when checking (the plain grid rules).
+impossible, or none found within the budget), 2 on bad input.
 Checking: exit 0 when the file replays cleanly, 1 when it does not (the first offending car and step are
 printed), 2 when the file cannot be read.
 """
@@ -19,9 +26,27 @@ from pathlib import Path
 
 from cr_opt.scenario import ScenarioError, load_scenario
 from cr_opt.strategies import StrategiesError, load_strategies, write_strategies
+from cr_torchrl.grid.rules import RULES, Rules, make_rules
 
-PLAN_DEFAULTS = {"no_handover": True, "body_clearance": 0.3, "obstacle_clearance": 0.05}
-CHECK_DEFAULTS = {"no_handover": False, "body_clearance": 0.0, "obstacle_clearance": None}
+PLAN_RULES = "body"
+CHECK_RULES = "plain"
+_CLEARANCES = ("body_clearance", "obstacle_clearance", "move_clearance")
+
+
+def _clearance(text: str) -> float | None:
+    """A clearance flag's value: metres >= 0, or ``off``; ValueError otherwise."""
+    if text.lower() in ("off", "none"):
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise ValueError(f"expected a distance in metres or 'off', got {text!r}") from None
+    if not (v >= 0 and v != float("inf")):
+        raise ValueError(f"must be a distance >= 0 in metres (or 'off'), got {text}")
+    return v
+
+
+_UNSET = object()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,17 +58,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", metavar="FILE", help="where to write the strategies (planning)")
     p.add_argument("--png", metavar="FILE", help="the strip of grid steps (default: the output with .png)")
     p.add_argument("--no-png", action="store_true", help="do not draw the strip")
+    p.add_argument("--rules", choices=RULES, default=None,
+                   help="the grid rules: body (no handover, body and obstacle clearances, the move check; default "
+                        "when planning) or plain (the paper's; default when checking)")
     h = p.add_mutually_exclusive_group()
     h.add_argument("--no-handover", dest="no_handover", action="store_const", const=True, default=None,
-                   help="no car enters a cell another car leaves in the same step (default when planning)")
+                   help="no car enters a cell another car held before the step (on under --rules body)")
     h.add_argument("--allow-handover", dest="no_handover", action="store_const", const=False,
-                   help="allow it (the plain grid rules; default when checking)")
-    p.add_argument("--body-clearance", type=float, metavar="M", default=None,
-                   help="car bodies at their nominal poses keep this distance (m) from each other "
-                        "(default 0.3 when planning, 0 when checking)")
-    p.add_argument("--obstacle-clearance", type=float, metavar="M", default=None,
-                   help="... and this distance (m) from the obstacles (default 0.05 when planning; when checking, "
-                        "the body clearance)")
+                   help="allow it (as the plain rules do)")
+    p.add_argument("--body-clearance", metavar="M", default=_UNSET,
+                   help="car bodies at their nominal poses keep this distance (m) from each other, or 'off' "
+                        "(body rules: 0.3)")
+    p.add_argument("--obstacle-clearance", metavar="M", default=_UNSET,
+                   help="... and this distance (m) from the obstacles, or 'off' (body rules: 0.05)")
+    p.add_argument("--move-clearance", metavar="M", default=_UNSET,
+                   help="the move check: a car's body swept along each move keeps this distance (m) from the "
+                        "obstacles, or 'off' (body rules: 0.05)")
     p.add_argument("--budget", type=float, metavar="SECONDS", default=60.0, help="time budget (default 60)")
     p.add_argument("--nodes", type=int, metavar="N", default=2_000_000, help="node budget (default 2,000,000)")
     p.add_argument("--expansion", choices=("joint", "od"), default="joint",
@@ -52,11 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _options(args, defaults) -> dict:
-    return {"no_handover": defaults["no_handover"] if args.no_handover is None else args.no_handover,
-            "body_clearance": defaults["body_clearance"] if args.body_clearance is None else args.body_clearance,
-            "obstacle_clearance": defaults["obstacle_clearance"] if args.obstacle_clearance is None
-            else args.obstacle_clearance}
+def _rules(args, default: str) -> Rules:
+    """The rules named by --rules (or the mode's default) with the single-check flags on top."""
+    kw = {name: getattr(args, name) for name in _CLEARANCES if getattr(args, name) is not _UNSET}
+    return make_rules(args.rules or default, no_handover=args.no_handover, **kw)
 
 
 def _error(msg: str) -> int:
@@ -66,10 +95,12 @@ def _error(msg: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    for name in ("body_clearance", "obstacle_clearance"):
-        v = getattr(args, name)
-        if v is not None and not v >= 0:
-            return _error(f"--{name.replace('_', '-')}: must be a distance >= 0 in metres, got {v}")
+    for name in _CLEARANCES:
+        if getattr(args, name) is not _UNSET:
+            try:
+                setattr(args, name, _clearance(getattr(args, name)))
+            except ValueError as e:
+                return _error(f"--{name.replace('_', '-')}: {e}")
     if args.check:
         return _check(args)
     return _plan(args)
@@ -90,14 +121,14 @@ def _check(args) -> int:
         return _error(f"{e} (fix: give a cr-strategies/1 file written by cr-plan or cr-rollout)")
     except (KeyError, TypeError, ValueError) as e:  # malformed content the format check did not name
         return _error(f"{args.check}: not a valid cr-strategies/1 file ({type(e).__name__}: {e})")
-    opts = _options(args, CHECK_DEFAULTS)
+    rules = _rules(args, CHECK_RULES)
     try:
-        report = check_strategies(strategies, **opts)
+        report = check_strategies(strategies, rules=rules)
     except ValueError as e:  # e.g. more cars than the env has colours for
         return _error(f"{args.check}: cannot replay: {e}")
     print(f"{args.check}: {report}")
-    if not args.quiet and report.ok:
-        print(f"  collisions 0; options {json.dumps(opts)}")
+    if not args.quiet:
+        print(f"  rules {json.dumps(rules.to_dict())}")
     return 0 if report.ok else 1
 
 
@@ -112,16 +143,22 @@ def _plan(args) -> int:
         return _error(str(e))
     if args.budget <= 0 or args.nodes <= 0:
         return _error("--budget and --nodes must be positive")
-    opts = _options(args, PLAN_DEFAULTS)
+    rules = _rules(args, PLAN_RULES)
 
     def progress(info: dict) -> None:
-        if not args.quiet:
+        if args.quiet:
+            return
+        if "message" in info:
+            print(f"  ... {info['message']}", file=sys.stderr)
+        else:
             print(f"  ... {info['expanded']} expanded, {info['open']} open, makespan bound "
                   f"{info['f_makespan']} (weight {info['weight']:g})", file=sys.stderr)
 
+    if not args.quiet:
+        print(f"{scenario.name}: {scenario.n_vehicles} cars, rules {json.dumps(rules.to_dict())}", file=sys.stderr)
     try:
-        result = plan(scenario, time_budget_s=args.budget, node_budget=args.nodes, expansion=args.expansion,
-                      progress=progress, **opts)
+        result = plan(scenario, rules=rules, time_budget_s=args.budget, node_budget=args.nodes,
+                      expansion=args.expansion, progress=progress)
     except ValueError as e:
         return _error(str(e))
     print(f"{scenario.name}: {result.summary()}")

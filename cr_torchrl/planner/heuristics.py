@@ -1,4 +1,4 @@
-"""Per-car pose tables, single-car moves through the grid core, BFS distances and body-clearance tables.
+"""Per-car pose tables, single-car moves through the grid core, and BFS distances.
 
 A car's pose is its (front, back) pair of free, 8-neighbouring cells: about a hundred in ``parking_4v``.
 Everything the search needs per car is precomputed here once, always through :class:`GridCore` (the rules
@@ -7,9 +7,10 @@ diagonal squeeze between walls), where it lands, and whether that move arrives. 
 pose to a car's arrival is the per-car heuristic; the max over cars bounds the makespan, the sum bounds
 the total moves.
 
-Body clearance: the car body (``VehicleParams.body_box``) placed at ``Scenario.nominal_pose`` of every
-pose, measured exactly (``cr_opt.geometry``) against the obstacles and against a second car at every
-other pose.
+The body rules (obstacle clearance, move check) act here through the core too: a move they refuse is a
+collision of the car alone, so it is not a legal single-car move, and the BFS distance stays a lower bound
+under them. Car-to-car clearance is the core's small translation-invariant table
+(:mod:`cr_torchrl.grid.body`), so nothing here grows with the square of the number of poses.
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from cr_opt.geometry import body_polygons, polygon_distances
-from cr_opt.scenario import Pose2, Scenario
-from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
+from cr_opt.scenario import Pose2
+from cr_torchrl.grid.rules import DIRS, N_ACTIONS, STOP, GridCore, GridState
 
 UNREACHABLE = np.iinfo(np.int32).max // 4
+STEP_COST = 1 << 20  # cost of a step: > any number of moves in a plan, so the makespan is compared first
 
 
 @dataclass
@@ -55,31 +56,22 @@ class PoseTable:
 
 
 def pose_table(core: GridCore) -> PoseTable:
-    from cr_torchrl.grid.rules import DIRS
-
+    """Every (front, back) pair of free 8-neighbouring cells, ordered by back cell (x, then y), then heading."""
     W, H = core.W, core.H
-    fronts, backs = [], []
+    x, y, h = (a.reshape(-1) for a in np.meshgrid(np.arange(W), np.arange(H), np.arange(8), indexing="ij"))
+    backs = np.stack([x, y], -1)
+    fronts = backs + DIRS[h]
+    ok = ~core.wall(backs) & ~core.wall(fronts)
     lut = np.full((W, H, 8), -1, dtype=np.int64)
-    for x in range(W):
-        for y in range(H):
-            b = np.array([x, y])
-            if core.wall(b):
-                continue
-            for h, d in enumerate(DIRS):
-                f = b + d
-                if core.wall(f):
-                    continue
-                lut[x, y, h] = len(fronts)
-                fronts.append(f)
-                backs.append(b)
-    return PoseTable(np.array(fronts, dtype=np.int64).reshape(-1, 2),
-                     np.array(backs, dtype=np.int64).reshape(-1, 2), lut)
+    lut[x[ok], y[ok], h[ok]] = np.arange(int(ok.sum()))
+    return PoseTable(fronts[ok], backs[ok], lut)
 
 
 def single_car_core(core: GridCore, car: int) -> GridCore:
-    """The same rules with only car ``car`` on the map."""
+    """The same rules with only car ``car`` on the map (the body tables come from the cache)."""
     sc = core.scenario
-    return GridCore(replace(sc, vehicles=(sc.vehicles[car],)), rewards=core.rewards, max_steps=core.max_steps)
+    return GridCore(replace(sc, vehicles=(sc.vehicles[car],)), rewards=core.rewards, max_steps=core.max_steps,
+                    rules=core.rules)
 
 
 @dataclass
@@ -92,12 +84,8 @@ class CarMoves:
     dist: np.ndarray  # [P] int64: fewest moves from the pose to arrival (UNREACHABLE if impossible)
 
 
-def car_moves(core: GridCore, table: PoseTable, car: int, allowed: np.ndarray | None = None) -> CarMoves:
-    """Step the car alone from every pose with every action in one batched core call.
-
-    ``allowed[P]`` (optional) masks poses a car may not enter (e.g. too close to an obstacle); moves
-    into them are illegal, which keeps the BFS distance a valid lower bound under that option.
-    """
+def car_moves(core: GridCore, table: PoseTable, car: int) -> CarMoves:
+    """Step the car alone from every pose with every action in one batched core call."""
     one = single_car_core(core, car)
     P = table.size
     f = np.repeat(table.front, N_ACTIONS, axis=0)[:, None, :]  # [P*7, 1, 2]
@@ -110,8 +98,6 @@ def car_moves(core: GridCore, table: PoseTable, car: int, allowed: np.ndarray | 
     tgt = table.index(res.state.front[:, 0], res.state.back[:, 0])
     ok &= tgt >= 0
     tgt = np.where(ok, tgt, np.repeat(np.arange(P), N_ACTIONS))
-    if allowed is not None:
-        ok &= allowed[tgt]
     legal = ok.reshape(P, N_ACTIONS)
     legal[:, STOP] = True
     target = tgt.reshape(P, N_ACTIONS)
@@ -140,32 +126,3 @@ def _arrival_distance(legal: np.ndarray, target: np.ndarray, arrives: np.ndarray
                 dist[p] = dist[q] + 1
                 queue.append(p)
     return dist
-
-
-# -- body clearance ------------------------------------------------------------------------------------
-def pose_bodies(scenario: Scenario, table: PoseTable) -> np.ndarray:
-    """[P, 4, 2] car body polygons at the nominal pose of every grid pose."""
-    xs, ys, psis = zip(*(scenario.nominal_pose(table.pose(i)) for i in range(table.size)))
-    return body_polygons(scenario.vehicle, np.array(xs), np.array(ys), np.array(psis))
-
-
-@dataclass
-class Clearance:
-    """Exact body distances: ``obstacle[P]`` to the nearest obstacle, ``pair[P, P]`` between two cars."""
-
-    obstacle: np.ndarray
-    pair: np.ndarray
-
-
-def clearance_tables(scenario: Scenario, table: PoseTable) -> Clearance:
-    bodies = pose_bodies(scenario, table)
-    P = table.size
-    obs = np.full(P, np.inf)
-    for poly in scenario.obstacles:
-        obs = np.minimum(obs, polygon_distances(bodies, np.asarray(poly, float)))
-    i, j = np.triu_indices(P, k=1)
-    d = polygon_distances(bodies[i], bodies[j])
-    pair = np.full((P, P), -np.inf)
-    pair[i, j] = d
-    pair[j, i] = d
-    return Clearance(obstacle=obs, pair=pair)

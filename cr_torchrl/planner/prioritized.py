@@ -3,20 +3,22 @@
 Cars are planned one at a time, in a priority order. Each car gets a space-time BFS (fewest steps) over its
 own poses while the cars planned before it follow their plans; every candidate move is stepped through the
 grid core together with those cars (the cars not planned yet are off the map), and kept only if nobody
-collides or bounces and the extra constraints (no handover, body clearance) hold. A ``stay`` car's arrival
-is accepted only if the earlier cars' remaining plans still run with it parked. The joint plan is finally
-replayed through the same expansion as the joint search, so what this returns is always valid; it is not
-optimal, and it can fail where a joint plan exists.
+collides or bounces under the core's rules (the body rules included). A ``stay`` car's arrival is
+accepted only if the earlier cars' remaining plans still run with it parked. The joint plan is finally
+replayed step by step through the core, so what this returns is always valid; it is not optimal, and it
+can fail where a joint plan exists. Its cost grows with the number of cars, not with 7^n, so it plans any
+number of cars.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from cr_torchrl.grid.rules import STOP, GridState
-from cr_torchrl.planner.heuristics import UNREACHABLE
+from cr_torchrl.planner.heuristics import STEP_COST, UNREACHABLE
 
 
 def _joint_rows(js, plans, t, car, poses, acts, others_done):
@@ -44,19 +46,9 @@ def _joint_rows(js, plans, t, car, poses, acts, others_done):
     return st, act
 
 
-def _filter(js, st, res, act, mask):
-    """Rows where nobody collided or bounced and the options hold (cars in ``mask`` [n] count)."""
-    from cr_torchrl.planner.search import clearance_ok, handover
-
-    ok = ~(res.collided | res.bounced).any(-1)
-    moving = res.active & (act != STOP)
-    if js.no_handover:
-        ok &= ~handover(st.front, st.back, res.state.front, res.state.back, moving)
-    if js.tables is not None:
-        shown = (res.state.present | res.terminated) & mask[None]
-        pose = js.table.index(res.state.front, res.state.back)
-        ok &= clearance_ok(js.tables, pose, shown, js.clearance, js.obstacle_clearance, js._pair)
-    return ok
+def _ok(res) -> np.ndarray:
+    """Rows where nobody collided or bounced (the cars not planned yet are off the map and never do)."""
+    return ~(res.collided | res.bounced).any(-1)
 
 
 def _plan_car(js, car, plans, horizon, deadline):
@@ -64,8 +56,6 @@ def _plan_car(js, car, plans, horizon, deadline):
     P, n = js.P, js.n
     planned = set(plans)
     others = [j for j in range(n) if j != car and j not in planned]
-    mask = np.zeros(n, bool)
-    mask[list(planned) + [car]] = True
     legal = js.moves[car].legal
     frontier = np.array([js.start[car]])
     parents: list[dict[int, tuple[int, int]]] = []  # per step t: pose at t + 1 -> (pose at t, action)
@@ -76,7 +66,7 @@ def _plan_car(js, car, plans, horizon, deadline):
         poses = frontier[rows]
         st, act = _joint_rows(js, plans, t, car, poses, acts, others)
         res = js.core.step(st, act)
-        ok = _filter(js, st, res, act, mask)
+        ok = _ok(res)
         layer: dict[int, tuple[int, int]] = {}
         arrivals = []
         new_pose = js.table.index(res.state.front[:, car], res.state.back[:, car])
@@ -89,7 +79,7 @@ def _plan_car(js, car, plans, horizon, deadline):
         for r in arrivals:
             seq, aseq = _backtrack(parents, t, int(poses[r]), int(acts[r]), js.start[car])
             seq.append(P)
-            if _still_runs(js, plans, car, seq, aseq, others, mask):
+            if _still_runs(js, plans, car, seq, aseq, others):
                 return seq, aseq
         frontier = np.array(sorted(layer), dtype=np.int64)
     return None
@@ -107,19 +97,19 @@ def _backtrack(parents, t, pose, action, start):
     return seq, aseq
 
 
-def _still_runs(js, plans, car, seq, aseq, others, mask):
+def _still_runs(js, plans, car, seq, aseq, others):
     """After ``car`` arrives, do the planned cars' remaining steps still go through?"""
     T = len(seq) - 1
     end = max((len(s) - 1 for s, _ in plans.values()), default=0)
     for t in range(T, end):
         st, act = _joint_rows(js, plans, t, car, np.array([js.P]), np.array([STOP]), others)
         res = js.core.step(st, act)
-        if not _filter(js, st, res, act, mask)[0]:
+        if not _ok(res)[0]:
             return False
     return True
 
 
-def prioritized(js, deadline: float, orders: int = 4):
+def prioritized(js, deadline: float, orders: int = 4, progress: Callable[[dict], None] | None = None):
     """A valid joint plan (codes per step, cost) from prioritised planning, trying a few orders, or None."""
     n = js.n
     d = js.dist[np.arange(n), js.start]
@@ -127,6 +117,7 @@ def prioritized(js, deadline: float, orders: int = 4):
         return None
     cands = [tuple(np.argsort(-d, kind="stable")), tuple(range(n)), tuple(np.argsort(d, kind="stable")),
              tuple(reversed(range(n)))]
+    ids = [v.id for v in js.scenario.vehicles]
     best = None
     tried = set()
     for order in cands[:orders]:
@@ -138,6 +129,9 @@ def prioritized(js, deadline: float, orders: int = 4):
         horizon = int(4 * d.max() + 10 * n + 20)
         for car in order:
             got = _plan_car(js, car, plans, horizon, deadline)
+            if progress is not None:
+                what = f"{len(got[1])} steps" if got is not None else "no plan among the cars before it"
+                progress({"message": f"prioritised, order {[ids[i] for i in order]}: car {ids[car]}: {what}"})
             if got is None:
                 plans = None
                 break
@@ -148,21 +142,27 @@ def prioritized(js, deadline: float, orders: int = 4):
             continue
         T = max(len(s) - 1 for s, _ in plans.values())
         path = [np.array([plans[i][0][min(t, len(plans[i][0]) - 1)] for i in range(n)]) for t in range(T + 1)]
-        cost = _verify(js, path)
+        cost = _verify(js, path, plans)
         if cost is not None and (best is None or cost < best[1]):
             best = (path, cost)
+            if progress is not None:
+                progress({"message": f"prioritised, order {[ids[i] for i in order]}: a valid plan, makespan {T}"})
     return best
 
 
-def _verify(js, path):
-    """Replay a joint path through the joint search's expansion; its cost, or None if a step is illegal."""
-    from cr_torchrl.planner.search import STEP_COST
-
+def _verify(js, path, plans):
+    """Replay the joint plan through the core; its cost, or None if any step is refused or lands elsewhere."""
+    n = js.n
+    st = js.grid_state(path[0][None])
     cost = 0
-    for a, b in zip(path[:-1], path[1:]):
-        rows, child, nmov = js.expand(a[None])
-        hit = np.nonzero((child == b).all(-1))[0]
-        if not len(hit):
+    for t in range(len(path) - 1):
+        act = np.array([[plans[i][1][t] if t < len(plans[i][1]) else STOP for i in range(n)]])
+        res = js.core.step(st, act)
+        if not _ok(res)[0]:
             return None
-        cost += STEP_COST + int(nmov[hit].min())
+        st = res.state
+        pose = js.table.index(st.front[0], st.back[0])
+        if not (np.where(st.done[0], js.P, pose) == path[t + 1]).all():
+            return None
+        cost += STEP_COST + int((res.active & (act != STOP)).sum())
     return cost

@@ -6,23 +6,26 @@ car is then gone, a ``stay`` car stands on its goal for good). Nodes are expande
 action of every node in the batch (the product of each car's legal single-car actions, done cars Stop)
 goes through ONE batched :meth:`GridCore.step` call, and the successors in which no car collided or
 bounced are kept (``expansion="od"``: operator decomposition instead, one car's action per search level,
-measured about as fast on parking_4v; see scripts/bench_plan.py). Optional constraints on top of the plain
-rules make plans physically plausible: ``no_handover`` (no car enters a cell that another car leaves in the
-same step) and ``body_clearance`` (the car bodies at the nominal poses of every grid state keep this
-distance from each other and, unless ``obstacle_clearance`` gives another, from the obstacles; a ``leave``
-car counts at its arrival step and is gone after it).
+measured about as fast on parking_4v; see scripts/bench_plan.py).
 
-On parking_4v the plain optimum is 7 steps, and so it stays with no handover, 0.3 m between the car bodies
-and 0.05 m (the optimisation's d_min) to the obstacles: the defaults. 0.3 m to the obstacles as well would
-cost 3 steps (makespan 10), because a car turning diagonally into or out of a slot stands only 0.23 m from
-the parked cars beside it; the continuous stage moves the cars off their nominal poses anyway.
+The rules are the core's (:class:`~cr_torchrl.grid.rules.Rules`): ``rules="body"`` by default (no
+handover, 0.3 m between the car bodies at their nominal poses, 0.05 m from the bodies to the obstacles,
+and the move check), ``rules="plain"`` for the paper's grid rules; single checks can be set on their own
+(``plan(..., obstacle_clearance=0.3)``). A move the rules refuse is a collision, so it is never part of a
+plan, and there is no second copy of any rule here.
+
+On parking_4v the plain optimum is 7 steps, and so it stays under the body rules. 0.3 m to the obstacles
+as well would cost 3 steps (makespan 10), because a car turning diagonally into or out of a slot stands
+only 0.23 m from the parked cars beside it; the continuous stage moves the cars off their nominal poses
+anyway.
 
 Cost of a step: ``STEP_COST + (number of cars that moved)``, so that the makespan dominates and the total
 moves break ties. The heuristic is ``STEP_COST * max_i d_i + sum_i d_i`` with ``d_i`` the BFS distance of
 car ``i`` alone to its arrival: admissible and consistent, so the first goal popped is optimal. A quick
 weighted-A* pass first gives an incumbent (or, where it finds none within its share of the budget,
 prioritised planning, :mod:`cr_torchrl.planner.prioritized`); the incumbent prunes the A* and is returned,
-marked not proven optimal, if the optimal search runs out of budget.
+marked not proven optimal, if the optimal search runs out of budget. With more than ``MAX_CARS`` cars the
+joint expansion is too large, and prioritised planning alone plans them (valid, never proven optimal).
 """
 
 from __future__ import annotations
@@ -39,13 +42,14 @@ import numpy as np
 
 from cr_opt.scenario import Pose2, Scenario, load_scenario
 from cr_opt.strategies import Strategies
-from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState
-from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, clearance_tables, pose_table
+from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState, Rules, make_rules
+from cr_torchrl.planner.heuristics import STEP_COST, UNREACHABLE, car_moves, pose_table
 from cr_torchrl.planner.prioritized import prioritized
 
-STEP_COST = 1 << 20  # > any number of moves in a plan, so the makespan is compared first
 MAX_STORED = 5_000_000  # stored search nodes (~0.5 GB with the open list and the table): a memory budget
 MAX_CARS = 6  # 7^6 joint actions per node is the most one batched expansion handles comfortably
+
+__all__ = ["MAX_CARS", "STEP_COST", "JointSearch", "PlanResult", "plan"]
 
 
 @dataclass
@@ -93,36 +97,32 @@ def git_commit() -> str | None:
 class JointSearch:
     """The joint state space of a scenario and its batched expansion through the grid core."""
 
-    def __init__(self, scenario: Scenario, no_handover: bool = True, body_clearance: float = 0.3,
-                 obstacle_clearance: float | None = None):
-        self.clearance, self.obstacle_clearance = check_clearances(body_clearance, obstacle_clearance)
+    def __init__(self, scenario: Scenario, rules: str | Rules = "body"):
         self.scenario = scenario
-        self.no_handover = bool(no_handover)
-        self.core = GridCore(scenario, max_steps=np.iinfo(np.int32).max)
+        self.rules = make_rules(rules)
+        self.core = GridCore(scenario, max_steps=np.iinfo(np.int32).max, rules=self.rules)
         self.n = n = self.core.n
-        if n > MAX_CARS:
-            raise ValueError(f"the planner handles at most {MAX_CARS} cars; {scenario.name} has {n}")
         self.table = pose_table(self.core)
         self.P = P = self.table.size
-        on = self.clearance > 0 or self.obstacle_clearance > 0
-        self.tables = clearance_tables(scenario, self.table) if on else None
-        allowed = self.tables.obstacle >= self.obstacle_clearance if self.tables is not None else None
-        self.moves = [car_moves(self.core, self.table, i, allowed) for i in range(n)]
+        self.moves = [car_moves(self.core, self.table, i) for i in range(n)]
         # legal[i]: [P + 1, 7]; the last row is an arrived car, which only "stops"
         self.legal = [np.vstack([m.legal, np.eye(1, N_ACTIONS, STOP, dtype=bool)]) for m in self.moves]
         self.dist = np.stack([np.append(m.dist, 0) for m in self.moves])  # [n, P + 1]
-        self.joint = np.stack(np.meshgrid(*[np.arange(N_ACTIONS)] * n, indexing="ij"), -1).reshape(-1, n)
-        if n * np.log2(P + 1) > 62:  # the state keys are int64
-            raise ValueError(f"{scenario.name}: {n} cars on {P} poses each is too large a joint state for the "
-                             "planner")
-        # operator decomposition keys also hold the actions assigned so far
-        self.od_ok = n * np.log2(P + 1) + np.log2(n + 1) + n * np.log2(N_ACTIONS) <= 62
-        self.radix = (P + 1) ** np.arange(n, dtype=np.int64)
-        self.goal_key = int(P * self.radix.sum())
         self.start = np.array([self.table.index_of(v.start) for v in scenario.vehicles], dtype=np.int64)
         self.goal_pose = np.array([self.table.index_of(v.goal) for v in scenario.vehicles], dtype=np.int64)
         self._car = np.arange(n)
-        self._pair = np.triu_indices(n, k=1)
+        # the joint search: 7^n joint actions per node, and int64 state keys
+        bits = n * np.log2(P + 1)
+        self.joint_ok = n <= MAX_CARS and bits <= 62
+        self.why_not_joint = ("" if self.joint_ok else
+                              f"joint A* handles at most {MAX_CARS} cars" if n > MAX_CARS else
+                              f"{n} cars on {P} poses each is too large a joint state for int64 keys")
+        # operator decomposition keys also hold the actions assigned so far
+        self.od_ok = self.joint_ok and bits + np.log2(n + 1) + n * np.log2(N_ACTIONS) <= 62
+        if self.joint_ok:
+            self.joint = np.stack(np.meshgrid(*[np.arange(N_ACTIONS)] * n, indexing="ij"), -1).reshape(-1, n)
+            self.radix = (P + 1) ** np.arange(n, dtype=np.int64)
+            self.goal_key = int(P * self.radix.sum())
 
     # -- codes ---------------------------------------------------------------------------------------
     def key(self, codes: np.ndarray) -> np.ndarray:
@@ -143,21 +143,11 @@ class JointSearch:
                          present=~done | self.core.stay, t=np.zeros(len(codes), np.int64))
 
     def start_problem(self) -> str:
-        """Why the start itself breaks the options ('' if it does not)."""
-        if self.tables is None:
+        """Why the start itself breaks the rules ('' if it does not)."""
+        got = self.core.pose_problem(self.core.start_front, self.core.start_back, np.ones(self.n, bool))
+        if got is None:
             return ""
-        s = self.start
-        for i in range(self.n):
-            d = self.tables.obstacle[s[i]]
-            if d < self.obstacle_clearance:
-                return (f"car {self.scenario.vehicles[i].id} starts {d:.2f} m from an obstacle, below the "
-                        f"obstacle clearance {self.obstacle_clearance} m (use a smaller --obstacle-clearance)")
-        for i, j in zip(*self._pair):
-            d = self.tables.pair[s[i], s[j]]
-            if d < self.clearance:
-                return (f"cars {self.scenario.vehicles[i].id} and {self.scenario.vehicles[j].id} start {d:.2f} m "
-                        f"apart, below the body clearance {self.clearance} m (use a smaller --body-clearance)")
-        return ""
+        return f"{self.core.car_label(got[0])} at its start: {got[1]} (lower that clearance)"
 
     # -- expansion -----------------------------------------------------------------------------------
     def expand(self, codes: np.ndarray):
@@ -167,20 +157,12 @@ class JointSearch:
             mask &= self.legal[i][codes[:, i]][:, self.joint[:, i]]
         rows, cols = np.nonzero(mask)
         acts = self.joint[cols]
-        state = self.grid_state(codes[rows])
-        res = self.core.step(state, acts)
-        ok = np.nonzero(~(res.collided | res.bounced).any(-1))[0]  # the collision-free joint moves
+        res = self.core.step(self.grid_state(codes[rows]), acts)
+        ok = np.nonzero(~(res.collided | res.bounced).any(-1))[0]  # the joint moves the rules allow
         moving = (res.active & (acts != STOP))[ok]
-        nf, nb = res.state.front[ok], res.state.back[ok]
-        keep = np.ones(len(ok), bool)
-        if self.no_handover:
-            keep &= ~handover(state.front[ok], state.back[ok], nf, nb, moving)
-        new_pose = self.table.index(nf, nb)
-        if self.tables is not None:
-            shown = (res.state.present | res.terminated)[ok]
-            keep &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance, self._pair)
+        new_pose = self.table.index(res.state.front[ok], res.state.back[ok])
         child = np.where(res.state.done[ok], self.P, new_pose)
-        return rows[ok][keep], child[keep], moving[keep].sum(-1)
+        return rows[ok], child, moving.sum(-1)
 
     # -- operator decomposition ----------------------------------------------------------------------
     # A node (codes, acts, k): the joint state at time t, and the actions chosen in step t -> t+1 for
@@ -229,53 +211,10 @@ class JointSearch:
         child, cacts, ck = c.copy(), np.where(assigned, new_acts, 0), kk + 1
         full = np.nonzero(ok & last)[0]
         if len(full):
-            nf, nb = res.state.front[full], res.state.back[full]
-            keep = np.ones(len(full), bool)
-            if self.no_handover:
-                keep &= ~handover(state.front[full], state.back[full], nf, nb, moving[full])
-            new_pose = self.table.index(nf, nb)
-            if self.tables is not None:
-                shown = (res.state.present | res.terminated)[full]
-                keep &= clearance_ok(self.tables, new_pose, shown, self.clearance, self.obstacle_clearance,
-                                     self._pair)
-            ok[full[~keep]] = False
+            new_pose = self.table.index(res.state.front[full], res.state.back[full])
             child[full] = np.where(res.state.done[full], self.P, new_pose)
             cacts[full], ck[full] = 0, 0
         return rows[ok], child[ok], cacts[ok], ck[ok], cost[ok]
-
-
-def handover(front0, back0, front1, back1, moving) -> np.ndarray:
-    """[B]: some car enters a cell that another car leaves in the same step."""
-    span = int(max(front0.max(initial=0), back0.max(initial=0), front1.max(initial=0), back1.max(initial=0))) + 2
-    old = np.stack([front0, back0], -2) @ np.array([span, 1])  # [B, n, 2] cell ids
-    new = np.stack([front1, back1], -2) @ np.array([span, 1])
-    own = new[:, :, :, None] == old[:, :, None, :]  # [B, n, k, l]: new cell k of a car is its old cell l
-    enter = np.where(~own.any(-1) & moving[..., None], new, -1)  # [B, n, 2]: cells entered, else -1
-    leave = np.where(~own.any(-2) & moving[..., None], old, -2)  # cells left, else -2
-    n = front0.shape[1]
-    hit = enter[:, :, :, None, None] == leave[:, None, None, :, :]  # [B, i, k, j, l]
-    hit &= ~np.eye(n, dtype=bool)[None, :, None, :, None]
-    return hit.reshape(len(hit), -1).any(-1)
-
-
-def check_clearances(body_clearance: float, obstacle_clearance: float | None) -> tuple[float, float]:
-    """(car-car, car-obstacle) clearances in metres; ``obstacle_clearance=None`` takes ``body_clearance``."""
-    obstacle_clearance = body_clearance if obstacle_clearance is None else obstacle_clearance
-    for name, v in (("body_clearance", body_clearance), ("obstacle_clearance", obstacle_clearance)):
-        if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be a distance >= 0 in metres, got {v!r}")
-    return float(body_clearance), float(obstacle_clearance)
-
-
-def clearance_ok(tables, pose: np.ndarray, shown: np.ndarray, clearance: float, obstacle_clearance: float,
-                 pair) -> np.ndarray:
-    """[B]: every car on the map keeps ``obstacle_clearance`` from the obstacles and ``clearance`` from
-    every other car."""
-    ok = ((tables.obstacle[pose] >= obstacle_clearance) | ~shown).all(-1)
-    i, j = pair
-    if len(i):
-        ok &= ((tables.pair[pose[:, i], pose[:, j]] >= clearance) | ~shown[:, i] | ~shown[:, j]).all(-1)
-    return ok
 
 
 class _Nodes:
@@ -409,29 +348,30 @@ def _strategies(js: JointSearch, path: list[np.ndarray], source: dict) -> Strate
     return Strategies(scenario=sc, states=states, arrived=arrived, source=source)
 
 
-def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, body_clearance: float = 0.3,
-         obstacle_clearance: float | None = 0.05, time_budget_s: float = 60.0, node_budget: int = 2_000_000,
-         batch: int = 64, greedy_share: float = 0.2, expansion: str = "joint",
-         progress: Callable[[dict], None] | None = None) -> PlanResult:
+def plan(scenario: str | Path | dict | Scenario, *, rules: str | Rules = "body", time_budget_s: float = 60.0,
+         node_budget: int = 2_000_000, batch: int = 64, greedy_share: float = 0.2, expansion: str = "joint",
+         progress: Callable[[dict], None] | None = None, **overrides: Any) -> PlanResult:
     """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
 
-    ``no_handover``, ``body_clearance`` (m, car to car) and ``obstacle_clearance`` (m, car to obstacle;
-    None: the body clearance) are the extra constraints of the module doc.
+    ``rules``: ``"body"`` (default), ``"plain"`` or a :class:`~cr_torchrl.grid.rules.Rules`; ``overrides``
+    set single checks on top (``no_handover``, ``body_clearance``, ``obstacle_clearance``,
+    ``move_clearance``; a clearance of None is off), as :func:`~cr_torchrl.grid.rules.make_rules` does.
     ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
     at most ``greedy_share`` of the budget first finds some plan; A* then proves (or improves) it. Returns
-    the best plan found, with ``status`` telling whether it is proven optimal.
+    the best plan found, with ``status`` telling whether it is proven optimal. ``progress`` gets a dict
+    about once a second (and one per car planned by the prioritised fallback, with a ``message``).
     """
     t0 = time.monotonic()
     sc = load_scenario(scenario)
-    car_gap, obs_gap = check_clearances(body_clearance, obstacle_clearance)
+    the_rules = make_rules(rules, **overrides)
     if expansion not in ("joint", "od"):
         raise ValueError(f"expansion must be 'joint' or 'od', got {expansion!r}")
     od = expansion == "od"
-    options = {"no_handover": bool(no_handover), "body_clearance": car_gap, "obstacle_clearance": obs_gap,
-               "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
-    js = JointSearch(sc, no_handover=no_handover, body_clearance=car_gap, obstacle_clearance=obs_gap)
+    options = {**the_rules.to_dict(), "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
+    js = JointSearch(sc, rules=the_rules)
     if od and not js.od_ok:
-        raise ValueError(f"{sc.name}: too many cars for expansion='od' (its keys overflow); use 'joint'")
+        why = js.why_not_joint or "its keys overflow"
+        raise ValueError(f"{sc.name}: expansion='od' is not possible here ({why}); use 'joint'")
     deadline = t0 + time_budget_s
 
     def result(status, path=None, cost=None, expanded=0, generated=0, reason=""):
@@ -444,6 +384,8 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
                       "makespan": int(makespan), "total_moves": int(moves), "expanded": int(expanded),
                       "generated": int(generated), "seconds": round(seconds, 3), "options": options,
                       "commit": git_commit()}
+            if reason:
+                source["reason"] = reason
             strat = _strategies(js, path, source)
         return PlanResult(status=status, strategies=strat, makespan=None if makespan is None else int(makespan),
                           total_moves=None if moves is None else int(moves), expanded=int(expanded),
@@ -451,11 +393,19 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
 
     for i, v in enumerate(sc.vehicles):
         if js.dist[i, js.start[i]] >= UNREACHABLE:
-            extra = "" if js.tables is None else " within the obstacle clearance"
+            extra = "" if not the_rules.bodies else " under the body rules (its obstacle or move checks)"
             return result("no_solution", reason=f"car {v.id} cannot reach its goal even alone{extra}")
     why = js.start_problem()
     if why:
         return result("no_solution", reason=why)
+
+    if not js.joint_ok:  # prioritised planning alone
+        got = prioritized(js, deadline=deadline, progress=progress)
+        if got is not None:
+            return result("feasible", *got, reason=f"{js.why_not_joint}: prioritised planning, valid but not "
+                          "proven optimal")
+        return result("budget", reason=f"{js.why_not_joint}, and prioritised planning found no plan within "
+                      f"{time_budget_s:g} s (it is incomplete: a plan may still exist)")
 
     # 1. a quick plan (weighted A*, first goal generated) as incumbent and fallback
     g_out = _astar(js, weight=4.0, deadline=t0 + greedy_share * time_budget_s,
@@ -466,7 +416,8 @@ def plan(scenario: str | Path | dict | Scenario, *, no_handover: bool = True, bo
                       reason="no joint plan exists: every reachable joint state was searched")
     incumbent = (g_out.path, g_out.cost) if g_out.path is not None else None
     if incumbent is None:  # 1b. prioritised planning: incomplete, but cheap where the joint space is huge
-        incumbent = prioritized(js, deadline=min(deadline, time.monotonic() + greedy_share * time_budget_s))
+        incumbent = prioritized(js, deadline=min(deadline, time.monotonic() + greedy_share * time_budget_s),
+                                progress=progress)
     # 2. A*, pruned by the incumbent
     a_out = _astar(js, weight=1.0, deadline=deadline, node_budget=node_budget - g_out.expanded,
                    bound=incumbent[1] if incumbent else None, batch=batch, first_goal=False, progress=progress,
