@@ -1,10 +1,13 @@
 """Env-steps/s of the raw PettingZoo env, the wrapped env and the batched env, side by side in one run.
 
     python scripts/bench_env.py [--scenario parking_4v] [--ppc 2 10] [--seconds 3] [--threads 1]
+                                [--rules plain body]
 
 An env-step is one simultaneous step of all cars of one copy (so N copies stepped once = N env-steps).
 Actions are uniformly random; finished episodes are reset. Targets (issue 2): the batched env at N = 256 at
 least 30x the wrapped PettingZoo env, and the raw PettingZoo env at 140 x 140 at least 1,000 env-steps/s.
+Issue 11: under the body rules (``--rules``: the raw and the batched envs are measured under each) the
+batched env at N = 256 runs at no less than 0.7x the plain rules' env-steps/s, measured in the same run.
 """
 
 from __future__ import annotations
@@ -31,8 +34,8 @@ def timed(fn, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def bench_raw(scenario: str, ppc: int, seconds: float) -> float:
-    env = parallel_env(scenario, pixels_per_cell=ppc)
+def bench_raw(scenario: str, ppc: int, seconds: float, rules: str = "plain") -> float:
+    env = parallel_env(scenario, pixels_per_cell=ppc, rules=rules)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
 
@@ -92,6 +95,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     p.add_argument("--sizes", type=int, nargs="+", default=[64, 256], help="batched env sizes N")
     p.add_argument("--backends", action="store_true", help="also time numpy against torch for the core's ops")
+    p.add_argument("--rules", nargs="+", default=["plain", "body"], help="grid rules to measure the raw and "
+                   "batched envs under (the wrappers: plain only)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     if args.backends:
@@ -99,24 +104,34 @@ def main() -> None:
     _ = step_mdp  # imported for users reading this file: step_and_maybe_reset does the step_mdp
     print(f"scenario {args.scenario}, torch threads {args.threads}, {args.seconds:.0f} s per figure")
     print(f"{'env':<44}{'obs':>10}{'env-steps/s':>14}{'x wrapped':>11}")
+    ratios = []
     for ppc in args.ppc:
         side = 14 * ppc
         obs = f"{side}x{side}"
         rows = []
-        raw = bench_raw(args.scenario, ppc, args.seconds)
-        rows.append(("PettingZoo env (raw)", raw))
         pz = parallel_env(args.scenario, pixels_per_cell=ppc)
         plain = PettingZooWrapper(pz, group_map={"agents": pz.possible_agents}, use_mask=True,
                                   done_on_any=False, categorical_actions=True)
         wrapped = bench_torchrl(plain, args.seconds, 1)
         rows.append(("PettingZooWrapper(PettingZoo env)", wrapped))
         rows.append(("ParkingWrapper (agents lookup fixed)", bench_torchrl(wrap(pz), args.seconds, 1)))
-        for n in args.sizes:
-            env = BatchedParkingEnv(args.scenario, num_envs=n, pixels_per_cell=ppc)
-            rows.append((f"BatchedParkingEnv N={n}", bench_torchrl(env, args.seconds, n)))
+        by_rules = {}
+        for rules in args.rules:
+            rows.append((f"PettingZoo env (raw), {rules}", bench_raw(args.scenario, ppc, args.seconds, rules)))
+            for n in args.sizes:
+                env = BatchedParkingEnv(args.scenario, num_envs=n, pixels_per_cell=ppc, rules=rules)
+                v = bench_torchrl(env, args.seconds, n)
+                by_rules[rules, n] = v
+                rows.append((f"BatchedParkingEnv N={n}, {rules}", v))
         for name, v in rows:
             print(f"{name:<44}{obs:>10}{v:>14,.0f}{v / wrapped:>10.1f}x")
-    print("targets: batched N=256 >= 30x PettingZooWrapper; raw PettingZoo env at 140x140 >= 1,000 env-steps/s")
+        for n in args.sizes:
+            if ("plain", n) in by_rules and ("body", n) in by_rules:
+                ratios.append((obs, n, by_rules["body", n] / by_rules["plain", n]))
+    for obs, n, r in ratios:
+        print(f"body / plain rules, BatchedParkingEnv N={n}, {obs}: {r:.2f}x")
+    print("targets: batched N=256 >= 30x PettingZooWrapper; raw PettingZoo env at 140x140 >= 1,000 env-steps/s; "
+          "body >= 0.7x plain at N=256")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 from cr_torchrl import parallel_env
 from cr_torchrl.envs.batched import BatchedParkingEnv
 from cr_torchrl.envs.wrap import make_pettingzoo_env, wrap
-from cr_torchrl.grid.render import SLOT_RGB, goal_stencil
+from cr_torchrl.grid.render import PALETTE, SLOT_RGB, goal_stencil
+from cr_torchrl.grid.rules import BODY
 
 ORANGE_F, ORANGE_B = SLOT_RGB[0]
 CYAN_F = SLOT_RGB[1][0]
@@ -20,6 +21,27 @@ CYAN_F = SLOT_RGB[1][0]
 def test_parallel_api_and_seed():
     parallel_api_test(parallel_env("parking_4v"), num_cycles=200)
     parallel_seed_test(lambda: parallel_env("parking_3v", pixels_per_cell=2), num_cycles=200)
+
+
+def test_parallel_api_under_body_rules():
+    env = parallel_env("parking_4v", pixels_per_cell=2, rules="body")
+    assert env.core.rules.name == "body" and env.core.rules.no_handover
+    parallel_api_test(env, num_cycles=200)
+    parallel_seed_test(lambda: parallel_env("parking_3v", pixels_per_cell=2, rules="body"), num_cycles=200)
+
+
+def test_rules_option():
+    assert parallel_env("parking_1v").core.rules.name == "plain"  # the paper's rules by default
+    env = parallel_env("parking_2v", rules="body", body_clearance=0.5, obstacle_clearance=0.1)
+    assert (env.core.rules.body_clearance, env.core.rules.obstacle_clearance) == (0.5, 0.1)
+    b = BatchedParkingEnv("parking_2v", num_envs=2, pixels_per_cell=2, rules="body")
+    assert b.core.rules == BODY
+    with pytest.raises(ValueError, match="rules: unknown value 'physics'; use one of"):
+        parallel_env("parking_1v", rules="physics")
+    with pytest.raises(ValueError, match="rules: unknown value"):
+        BatchedParkingEnv("parking_1v", num_envs=2, rules="Body")
+    with pytest.raises(ValueError, match="obstacle_clearance must be a distance >= 0"):
+        parallel_env("parking_1v", rules="body", obstacle_clearance=-1)
 
 
 def test_observations_paper_size_and_ego_colours():
@@ -128,13 +150,15 @@ def test_batched_env_has_the_wrapped_env_specs():
     assert w.reset_keys == b.reset_keys
 
 
-@pytest.mark.parametrize("scenario,ppc,max_steps", [(NEAR, 2, 20), ("parking_1v", 2, 12), ("parking_2v", 3, 25),
-                                                    ("parking_4v", 2, 40), ("parking_4v", 10, 15)])
-def test_parity_wrapped_vs_batched(scenario, ppc, max_steps):
+@pytest.mark.parametrize("scenario,ppc,max_steps,rules", [
+    (NEAR, 2, 20, "plain"), ("parking_1v", 2, 12, "plain"), ("parking_2v", 3, 25, "plain"),
+    ("parking_4v", 2, 40, "plain"), ("parking_4v", 10, 15, "plain"), (NEAR, 2, 20, "body"),
+    ("parking_4v", 2, 40, "body")])
+def test_parity_wrapped_vs_batched(scenario, ppc, max_steps, rules):
     """Random actions: identical cells, rewards, dones, masks and observations, resets included."""
     N, steps = 3, 700 if ppc < 10 else 120
     opts = dict(pixels_per_cell=ppc, max_steps=max_steps, arrival="stay" if scenario == "parking_2v" else None,
-                distance="center" if scenario == "parking_1v" else "frobenius")
+                distance="center" if scenario == "parking_1v" else "frobenius", rules=rules)
     wrapped = [wrap(parallel_env(scenario, **opts)) for _ in range(N)]
     batched = BatchedParkingEnv(scenario, num_envs=N, **opts)
     n = batched.n_agents
@@ -143,8 +167,11 @@ def test_parity_wrapped_vs_batched(scenario, ppc, max_steps):
     tds = [w.reset() for w in wrapped]
     tb = batched.reset()
     finished = arrived = 0
+    collisions = {"plain": 0, "body": 0}
+    plain = BatchedParkingEnv(scenario, num_envs=N, **{**opts, "rules": "plain"}).core
     for _ in range(steps):
         acts = torch.as_tensor(rng.choice(7, size=(N, n), p=[.1, .15, .2, .15, .15, .1, .15]))
+        prev = batched.gstate.copy()
         outs = []
         for k, w in enumerate(wrapped):
             tds[k]["agents", "action"] = acts[k]
@@ -152,6 +179,9 @@ def test_parity_wrapped_vs_batched(scenario, ppc, max_steps):
         tb["agents", "action"] = acts
         ob = batched.step(tb)
         ref = torch.stack([o["next"] for o in outs])
+        if rules == "body":  # the same moves under the plain rules, from the same cells
+            collisions["plain"] += int(plain.step(prev, acts.numpy()).collided.sum())
+            collisions["body"] += int(ob["next", "agents", "info", "collision"].sum())
         assert set(ref.keys(True, True)) == set(ob["next"].keys(True, True))
         for key in ref.keys(True, True):
             assert torch.equal(ref[key], ob["next"][key]), key
@@ -171,6 +201,8 @@ def test_parity_wrapped_vs_batched(scenario, ppc, max_steps):
     assert finished > 0
     if scenario is NEAR:
         assert arrived > 20  # cars finished mid-episode, so the dead-agent conventions were compared
+    if rules == "body":  # the body rules refused something the plain rules allow, in the same random play
+        assert collisions["body"] > collisions["plain"]
 
 
 def test_serial_copies_of_pettingzoo_env():
@@ -188,3 +220,41 @@ def test_batched_partial_reset_only_touches_selected_copies():
     env.reset(TensorDict({"_reset": torch.tensor([[True], [False], [False], [True]])}, batch_size=[4]))
     assert np.array_equal(env.gstate.front[1:3], moved[1:3])
     assert np.array_equal(env.gstate.front[0], env.core.start_front)
+
+
+# eight cars parked nose to tail in two lanes of a 9 x 4 lot, every goal one step ahead
+EIGHT = {"name": "eight", "map": [".........", ".........", ".........", "........."],
+         "vehicles": [{"id": k, "start": {"front": [2 * (k % 4) + 1, k // 4 * 2], "back": [2 * (k % 4), k // 4 * 2]},
+                       "goal": {"front": [2 * (k % 4) + 1, k // 4 * 2 + 1], "back": [2 * (k % 4), k // 4 * 2 + 1]}}
+                      for k in range(8)]}
+
+
+def test_eight_cars_have_distinct_colours_at_the_training_resolution():
+    env = parallel_env(EIGHT, pixels_per_cell=2, channels_first=False)
+    obs, _ = env.reset()
+    assert len(obs) == 8 and obs["vehicle_0"].shape == (8, 18, 3)
+    for k in range(8):
+        img = obs[f"vehicle_{k}"]
+        seen = []
+        for v in EIGHT["vehicles"]:
+            for part in ("front", "back"):
+                x, y = v["start"][part]
+                block = img[(3 - y) * 2:(4 - y) * 2, x * 2:(x + 1) * 2].reshape(-1, 3)
+                assert (block == block[0]).all()  # a car cell is one flat colour, all 4 pixels of it
+                seen.append(tuple(block[0]))
+        assert len(set(seen)) == 16  # 8 cars x (front, back), all different, in every car's own view
+        assert seen[2 * k] == SLOT_RGB[0][0] and seen[2 * k + 1] == SLOT_RGB[0][1]  # itself orange
+    # the paper's colours first, then the new ones; every colour far from every other
+    assert SLOT_RGB[:4] == (((255, 119, 0), (128, 60, 0)), ((0, 255, 212), (0, 140, 117)),
+                            ((255, 255, 255), (128, 128, 128)), ((255, 0, 149), (128, 0, 74)))
+    colours = np.unique(PALETTE.astype(float), axis=0)
+    assert len(colours) == 2 + 16
+    gap = np.linalg.norm(colours[:, None] - colours[None], axis=-1) + 1e9 * np.eye(len(colours))
+    assert gap.min() >= 60
+    b = BatchedParkingEnv(EIGHT, num_envs=2, pixels_per_cell=2)
+    td = b.reset()
+    assert td["agents", "observation"].shape == (2, 8, 3, 8, 18)
+    nine = {**EIGHT, "vehicles": EIGHT["vehicles"] + [{"id": 8, "start": {"front": [8, 1], "back": [8, 0]},
+                                                       "goal": {"front": [8, 3], "back": [8, 2]}}]}
+    with pytest.raises(ValueError, match="observations have colours for at most 8 cars"):
+        parallel_env(nine, pixels_per_cell=2)

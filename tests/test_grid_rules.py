@@ -5,7 +5,21 @@ import pytest
 from grid_helpers import small_scenario
 
 from cr_opt.scenario import load_scenario
-from cr_torchrl.grid.rules import ACTION_NAMES, BL, BR, FL, FR, STOP, B, F, GridCore, Rewards, reverse_action
+from cr_torchrl.grid.rules import (
+    ACTION_NAMES,
+    BL,
+    BR,
+    FL,
+    FR,
+    STOP,
+    B,
+    F,
+    GridCore,
+    Rewards,
+    Rules,
+    make_rules,
+    reverse_action,
+)
 
 R = Rewards()
 
@@ -187,3 +201,132 @@ def test_parking_4v_start_is_collision_free_and_actions_validated():
     assert not core.colliding(s.front, s.back, s.present).any()
     with pytest.raises(ValueError, match="actions must be in"):
         core.step(s, np.array([[0, 0, 0, 9]]))
+
+
+# -- the body rules -----------------------------------------------------------------------------------
+def test_rules_validation():
+    from cr_torchrl.grid.rules import BODY, PLAIN, Rules, make_rules
+
+    assert make_rules("plain") == PLAIN == Rules() and make_rules("body") == BODY
+    assert BODY.no_handover and BODY.body_clearance == 0.3 and BODY.obstacle_clearance == 0.05
+    assert make_rules("body", obstacle_clearance=0.3).obstacle_clearance == 0.3
+    assert make_rules("body", body_clearance=None).body_clearance is None  # None: that check off
+    assert make_rules("plain", no_handover=True).name == "custom"
+    with pytest.raises(ValueError, match="rules: unknown value 'physical'"):
+        make_rules("physical")
+    with pytest.raises(ValueError, match="body_clearance must be a distance >= 0"):
+        Rules(body_clearance=-0.1)
+    with pytest.raises(ValueError, match="rules: unknown value"):
+        GridCore(load_scenario("parking_1v"), rules="bodies")
+
+
+def test_handover_refused_under_body_allowed_under_plain():
+    # car 0 follows car 1 in one lane; both drive forward: car 0 enters the cell car 1 leaves
+    cars = [((2, 0), (1, 0), (7, 0), (6, 0)), ((4, 0), (3, 0), (8, 0), (7, 0))]
+    plain = make(["........."], cars)
+    res = step(plain, plain.reset(), [F, F])
+    assert not res.collided.any() and cells(res.state, 0) == ((3, 0), (2, 0))
+    for rules in ("body", Rules(no_handover=True)):
+        core = make(["........."], cars, rules=rules)
+        res = step(core, core.reset(), [F, F])
+        # the car that enters is penalised and bounces; the car that left is not
+        assert res.collided[0].tolist() == [True, False] and res.bounced[0].tolist() == [True, False]
+        assert cells(res.state, 0) == ((2, 0), (1, 0)) and cells(res.state, 1) == ((5, 0), (4, 0))
+        d = np.sqrt(25 + 25)  # car 0 back at (2,0)/(1,0), goal (7,0)/(6,0): 5 cells each in x
+        assert res.reward[0, 0] == pytest.approx(R.time + R.collision + R.distance * d)
+        # one step later the cell is free: following is fine
+        res = step(core, res.state, [F, STOP])
+        assert not res.collided.any() and cells(res.state, 0) == ((3, 0), (2, 0))
+
+
+def test_body_in_obstacle_refused_under_body_allowed_under_plain():
+    # turning FR from (0,1)/(0,0) ends diagonally beside the wall cell (0,2): the nominal body is 0.9 m inside
+    # the obstacle the loader derives from that wall; the walled-X rule does not see it ((1,1) is free)
+    rows = ["#....", ".....", "....."]
+    cars = [((0, 1), (0, 0), (4, 0), (3, 0))]
+    plain = make(rows, cars)
+    res = step(plain, plain.reset(), [FR])
+    assert not res.collided[0, 0] and cells(res.state, 0) == ((1, 2), (0, 1))
+    core = make(rows, cars, rules="body")
+    nf, nb = core.apply(np.array([0, 1]), np.array([0, 0]), FR)
+    assert core.tables.obstacle[core._pose_id(nf, nb)] == pytest.approx(-0.9)
+    res = step(core, core.reset(), [FR])
+    # refused like a wall block: not made, r_c, no bounce
+    assert res.collided[0, 0] and not res.bounced[0, 0] and cells(res.state, 0) == ((0, 1), (0, 0))
+    d = np.sqrt(16 + 1 + 9 + 0)  # front (0,1)->(4,0), back (0,0)->(3,0)
+    assert res.reward[0, 0] == pytest.approx(R.time + R.collision + R.distance * d)
+    assert "its body at the new pose would be 0.900 m inside an obstacle" in core.explain(core.reset(),
+                                                                                      np.array([[FR]]), 0)
+    # a car that stops is not checked
+    res = step(core, core.reset(), [STOP])
+    assert not res.collided[0, 0] and cells(res.state, 0) == ((0, 1), (0, 0))
+
+
+def test_swept_move_through_an_obstacle_refused_with_the_move_check():
+    # parking_4v: a car in the lower slot's mouth, heading down, backs out swinging its rear (BL) into the
+    # aisle. Both nominal poses clear the parked cars, but the body swept along cr_opt's Bezier between them
+    # cuts 0.09 m into one
+    from dataclasses import replace
+
+    from cr_opt.scenario import Pose2, Vehicle
+
+    sc = load_scenario("parking_4v")
+    car = Vehicle(id=0, start=Pose2((6, 5), (6, 6)), goal=Pose2((12, 6), (11, 6)))
+    sc = replace(sc, vehicles=(car,))
+    for rules, refused in (("plain", False), ("body", False), (make_rules("body", move_clearance=0.05), True),
+                           (make_rules("body", move_clearance=None), False)):
+        core = GridCore(sc, rules=rules)
+        res = core.step(core.reset(), np.array([[BL]]))
+        assert res.collided[0, 0] == refused, rules
+        assert cells(res.state, 0) == (((6, 5), (6, 6)) if refused else ((6, 6), (7, 7)))
+        if refused:
+            t = core.tables
+            assert t.obstacle[core._pose_id(np.array([6, 6]), np.array([7, 7]))] >= 0.05  # the end pose is clear
+            assert t.swept[core._pose_id(np.array([6, 5]), np.array([6, 6])), BL] == pytest.approx(-0.09, abs=0.01)
+            assert "(the move check)" in core.explain(core.reset(), np.array([[BL]]), 0)
+
+
+def test_body_clearance_marks_the_moving_cars_only():
+    # two lanes; car 1 (heading -x) drives up to car 0: 0.9 m apart along x, 0.7 m across -> 1.14 m
+    rows = ["......", "......"]
+    c1 = ((4, 1), (5, 1), (0, 1), (1, 1))
+    core = make(rows, [((1, 0), (0, 0), (5, 0), (4, 0)), c1], rules=Rules(body_clearance=1.2))
+    res = step(core, core.reset(), [F, F])  # both move and end 1.14 m apart: both marked
+    assert res.collided[0].tolist() == [True, True] and res.bounced[0].tolist() == [True, True]
+    core = make(rows, [((2, 0), (1, 0), (5, 0), (4, 0)), c1], rules=Rules(body_clearance=1.2))
+    res = step(core, core.reset(), [STOP, F])  # car 0 waits: only the car that moved is penalised
+    assert res.collided[0].tolist() == [False, True] and cells(res.state, 1) == ((4, 1), (5, 1))
+    assert core.explain(core.reset(), np.array([[STOP, F]]), 1).startswith("its body comes 1.140 m from the "
+                                                                          "body of car 0")
+    res = step(make(rows, [((2, 0), (1, 0), (5, 0), (4, 0)), c1], rules=Rules(body_clearance=1.1)),
+               core.reset(), [STOP, F])
+    assert not res.collided.any()
+
+
+def test_pair_table_is_exact_within_its_reach_and_safe_beyond():
+    """The translation-invariant car-car table against the exact polygon distance of the two bodies at their
+    nominal poses, for every pair of poses of parking_4v."""
+    from cr_opt.geometry import body_polygons, polygon_distances
+    from cr_torchrl.grid.body import reach
+    from cr_torchrl.planner.heuristics import pose_table
+
+    sc = load_scenario("parking_4v")
+    core = GridCore(sc, rules="body")
+    table = pose_table(core)
+    P = table.size
+    poses = np.array([sc.nominal_pose(table.pose(i)) for i in range(P)])
+    bodies = body_polygons(sc.vehicle, poses[:, 0], poses[:, 1], poses[:, 2])
+    i, j = (a.reshape(-1) for a in np.meshgrid(np.arange(P), np.arange(P), indexing="ij"))
+    exact = polygon_distances(bodies[i], bodies[j])
+    looked_up = core.tables.pair_distance(table.back[i], core.heading(table.front[i], table.back[i]),
+                                          table.back[j], core.heading(table.front[j], table.back[j]))
+    R = core.tables.R
+    assert R == reach(sc, 0.3) == 3  # from the car's size, the cell size and the clearance
+    inside = (np.abs(table.back[j] - table.back[i]) <= R).all(-1)
+    assert inside.sum() > 0.3 * len(i) and (~inside).sum() > 0.1 * len(i)  # both sides are exercised
+    np.testing.assert_allclose(looked_up[inside], exact[inside], rtol=0, atol=1e-9)
+    assert (exact[~inside] > 0.3).all() and np.isinf(looked_up[~inside]).all()
+    # the step's boolean lookup says the same as the distances
+    close = core.too_close(np.stack([table.front[i], table.front[j]], 1), np.stack([table.back[i], table.back[j]], 1),
+                           np.ones((len(i), 2), bool))[:, 0, 1]
+    assert np.array_equal(close[i != j], (exact < 0.3)[i != j])

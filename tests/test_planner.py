@@ -356,3 +356,62 @@ def test_save_strip_handles_leave_stay_and_incomplete(tmp_path, parking_plans):
     assert panel_steps(7, 48) == list(range(8))
     steps = panel_steps(66, 12)
     assert steps[0] == 0 and steps[-1] == 66 and len(steps) == 12
+
+
+# -- memory, many cars -----------------------------------------------------------------------------------
+MEMORY_CHILD = """
+import json, resource, sys
+from cr_opt.scenario import scenario_from_dict
+from cr_torchrl.planner import plan
+W = H = 60
+rows = ["#" * W] + ["#" + "." * (W - 2) + "#" for _ in range(H - 2)] + ["#" * W]
+sc = scenario_from_dict({"name": "big", "map": rows, "vehicles": [
+    {"id": 0, "start": {"front": [6, 5], "back": [5, 5]}, "goal": {"front": [50, 40], "back": [49, 40]}},
+    {"id": 1, "start": {"front": [50, 10], "back": [51, 10]}, "goal": {"front": [8, 45], "back": [9, 45]}}]})
+r = plan(sc, time_budget_s=60)
+print(json.dumps({"status": r.status, "makespan": r.makespan,
+                  "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def test_planning_a_60x60_map_stays_under_1_gb():
+    """The car-car table is translation-invariant (8 x 8 x 7 x 7 entries), the obstacle table per pose; the
+    P x P table it replaced (P = 26,000 poses here) got this map killed at 23.7 GB. Peak RSS of a child."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", MEMORY_CHILD], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["status"] == "optimal" and got["makespan"] == 44
+    assert got["maxrss_kb"] < 1024 * 1024, got
+
+
+def lot_of(n):
+    """n cars nose to tail in the lanes of a 9 x 4 lot, each to leave one lane up."""
+    rows = [".........", ".........", ".........", "........."]
+    return small_scenario(rows, [((2 * (k % 4) + 1, k // 4 * 2), (2 * (k % 4), k // 4 * 2),
+                                  (2 * (k % 4) + 1, k // 4 * 2 + 1), (2 * (k % 4), k // 4 * 2 + 1)) for k in range(n)])
+
+
+def test_more_cars_than_joint_astar_takes_are_planned_by_prioritized_planning():
+    sc = lot_of(8)
+    r = plan(sc, time_budget_s=30)
+    assert r.status == "feasible" and not r.optimal and r.found
+    assert "joint A* handles at most 6 cars: prioritised planning" in r.reason
+    assert r.strategies.source["reason"] == r.reason
+    assert check_strategies(r.strategies, rules="body").ok and check_strategies(r.strategies).ok
+
+
+def test_cli_six_cars_out_of_joint_budget_falls_back_with_progress(tmp_path, capsys):
+    path = tmp_path / "six.yaml"
+    path.write_text(json.dumps(lot_of(6).to_dict()))
+    out = tmp_path / "six.json"
+    t = time.monotonic()
+    assert main(["--scenario", str(path), "-o", str(out), "--no-png", "--nodes", "3", "--budget", "20"]) == 0
+    assert time.monotonic() - t < 30
+    cap = capsys.readouterr()
+    assert "6 cars, rules" in cap.err and "prioritised, order" in cap.err and "a valid plan" in cap.err
+    assert "feasible: makespan" in cap.out
+    s = load_strategies(out)
+    assert s.complete and s.source["status"] == "feasible" and check_strategies(s, rules="body").ok

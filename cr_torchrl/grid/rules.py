@@ -137,6 +137,11 @@ def make_rules(rules: str | Rules = "plain", *, no_handover: bool | None = None,
     return replace(rules, **kw) if kw else rules
 
 
+def _gap(d: float) -> str:
+    """A signed body distance in words: 'x m from' or, for an overlap, 'x m inside'."""
+    return f"{d:.3f} m from" if d >= 0 else f"{-d:.3f} m inside"
+
+
 def reverse_action(a):
     """The action that exactly undoes ``a``: (7 - a) mod 7."""
     return (7 - np.asarray(a)) % 7
@@ -291,6 +296,10 @@ class GridCore:
         """Flat index into the padded wall grid; valid for cells at most one off the map."""
         return (cell[..., 0] + 1) * (self.H + 2) + (cell[..., 1] + 1)
 
+    def _self(self, n: int) -> np.ndarray:
+        """[n, n] identity (the scenario's cars, or any n for the diagnostics and tests)."""
+        return self._eye if n == self.n else np.eye(n, dtype=bool)
+
     def _pose_id(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
         """Pose id of the body tables: padded back-cell id * 8 + heading."""
         return self._cid(back) * 8 + heading_index(front, back)
@@ -334,7 +343,7 @@ class GridCore:
         h = heading_index(front, back)
         code = back[..., 0] * self._M + back[..., 1]
         near = self._close[h[:, :, None] * 8 + h[:, None, :], code[:, None, :] - code[:, :, None] + self._off]
-        return near & present[:, None, :] & present[:, :, None] & ~self._eye
+        return near & present[:, None, :] & present[:, :, None] & ~self._self(front.shape[1])
 
     def handover(self, front0: np.ndarray, back0: np.ndarray, front: np.ndarray, back: np.ndarray,
                  present: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -345,7 +354,7 @@ class GridCore:
         enter = self._cid(np.where(fwd[..., None], front, back))[:, :, None]
         of, ob = self._cid(front0)[:, None, :], self._cid(back0)[:, None, :]
         hit = (enter == of) | (enter == ob)
-        return hit & moving[:, :, None] & present[:, None, :] & ~self._eye
+        return hit & moving[:, :, None] & present[:, None, :] & ~self._self(front.shape[1])
 
     def alone_refused(self, front: np.ndarray, back: np.ndarray, action: np.ndarray) -> np.ndarray:
         """[...]: the move of ``action`` from (front, back) breaks the obstacle rule or the move check
@@ -444,13 +453,13 @@ class GridCore:
             for i in np.nonzero(present)[0]:
                 d = t.obstacle[pid[i]]
                 if d < r.obstacle_clearance:
-                    return int(i), (f"body {d:.3f} m from an obstacle, below the obstacle clearance "
+                    return int(i), (f"body {_gap(d)} an obstacle, below the obstacle clearance "
                                     f"{r.obstacle_clearance:g} m")
         if self._close is not None:
             close = self.too_close(front[None], back[None], present[None])[0]
             for i, j in zip(*np.nonzero(np.triu(close))):
                 d = self.pair_distance(front[i], back[i], front[j], back[j])
-                return int(i), (f"body {d:.3f} m from the body of {self.car_label(j)}, below the body clearance "
+                return int(i), (f"body {_gap(d)} the body of {self.car_label(j)}, below the body clearance "
                                 f"{r.body_clearance:g} m")
         return None
 
@@ -473,10 +482,10 @@ class GridCore:
         if act[0, k] != STOP and self.alone_refused(front[0, k], back[0, k], act[0, k]):
             d = t.obstacle[self._pose_id(raw_f[0, k], raw_b[0, k])]
             if r.obstacle_clearance is not None and d < r.obstacle_clearance:
-                return (f"its body at the new pose would be {d:.3f} m from an obstacle, below the obstacle "
+                return (f"its body at the new pose would be {_gap(d)} an obstacle, below the obstacle "
                         f"clearance {r.obstacle_clearance:g} m")
             d = t.swept[self._pose_id(front[0, k], back[0, k]), act[0, k]]
-            return (f"its body swept along the move comes {d:.3f} m from an obstacle, below the move "
+            return (f"its body swept along the move comes {_gap(d)} an obstacle, below the move "
                     f"clearance {r.move_clearance:g} m (the move check)")
         nf, nb, moving, _ = self._moved(s, act)
         p = s.present[0]
@@ -502,6 +511,6 @@ class GridCore:
             if close.any():
                 j = int(np.argmax(close))
                 d = self.pair_distance(nf[0, k], nb[0, k], nf[0, j], nb[0, j])
-                return (f"its body comes {d:.3f} m from the body of {self.car_label(j)}, below the body "
+                return (f"its body comes {_gap(d)} the body of {self.car_label(j)}, below the body "
                         f"clearance {r.body_clearance:g} m")
         return "is bounced back (a collision of another car)"
