@@ -30,8 +30,9 @@ from cr_opt.geometry import body_polygon, front_axle  # noqa: E402
 from cr_opt.result import CarTrajectory, OptResult  # noqa: E402
 from cr_opt.scenario import Pose2, Scenario  # noqa: E402
 
-CAR_COLORS = ("#ff7700", "#00b8a0", "#7f7f7f", "#e0007a")  # orange, cyan, grey, magenta (paper order)
-CAR_DARK = ("#9c4700", "#00695c", "#404040", "#80004a")
+# orange, cyan, grey, magenta (the paper's order), then blue, green, purple, brown for lots of up to 8 cars
+CAR_COLORS = ("#ff7700", "#00b8a0", "#7f7f7f", "#e0007a", "#2f6fd6", "#5aa02c", "#8e4fc2", "#a0642d")
+CAR_DARK = ("#9c4700", "#00695c", "#404040", "#80004a", "#1a3f7a", "#335c19", "#512d70", "#5c3a1a")
 WALL_COLOR = "#d9dee6"
 OBSTACLE_COLOR = "#5f6b7a"
 GRID_COLOR = "#b8c0cc"
@@ -263,6 +264,44 @@ def _save(fig, path: str | Path, dpi: int = 150) -> Path:
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
     plt.close(fig)
     return atomic_write(path, lambda f: f.write(buf.getvalue()))
+
+
+# ------------------------------------------------------------------------------------------------------
+# a scenario at a glance (cr-lots --png)
+# ------------------------------------------------------------------------------------------------------
+def plot_lot(scenario: Scenario, path: str | Path, *, title: str | None = None,
+             notes: dict[int, str] | None = None, dpi: int = 90) -> Path:
+    """The lot: walls, the derived obstacles, every car at its start (filled, numbered) and at its goal
+    (dashed outline; an arrow out of the lot for a ``leave`` goal), with a legend of the goals."""
+    L = scenario.cell_size
+    W, H = scenario.width * L, scenario.height * L
+    fig, ax = plt.subplots(figsize=(1.0 + 0.32 * scenario.width, 0.9 + 0.32 * scenario.height))
+    draw_lot(ax, scenario)
+    handles = []
+    for v in scenario.vehicles:
+        color, dark = car_color(scenario, v.id), car_color(scenario, v.id, dark=True)
+        gx, gy, gpsi = scenario.nominal_pose(v.goal)
+        draw_car(ax, scenario, v.id, gx, gy, gpsi, fill=False, lw=1.3, ls=(0, (3, 2)), zorder=2.5,
+                 label=str(v.id), arrow=False)
+        if v.on_arrival == "leave":
+            fx, fy = front_axle(scenario.vehicle, gx, gy, gpsi)
+            ax.annotate("", xy=(fx + 1.6 * math.cos(gpsi), fy + 1.6 * math.sin(gpsi)), xytext=(fx, fy),
+                        arrowprops={"arrowstyle": "-|>", "color": dark, "lw": 1.4}, zorder=2.6,
+                        annotation_clip=False)
+        x, y, psi = scenario.nominal_pose(v.start)
+        draw_car(ax, scenario, v.id, x, y, psi, alpha=0.9, zorder=3.5, label=str(v.id))
+        what = (notes or {}).get(v.id, v.on_arrival)
+        handles.append(Rectangle((0, 0), 1, 1, facecolor=color, edgecolor=dark,
+                                 label=f"car {v.id}: {what}" + ("" if what == v.on_arrival else
+                                                                f" ({v.on_arrival})")))
+    ax.set_xlim(0, W)
+    ax.set_ylim(0, H)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False,
+              title="filled: start, dashed: goal", title_fontsize=7)
+    ax.set_title(title or scenario.name, fontsize=8)
+    return _save(fig, path, dpi=dpi)
 
 
 # ------------------------------------------------------------------------------------------------------
