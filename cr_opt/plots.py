@@ -283,7 +283,7 @@ def plot_lot(scenario: Scenario, path: str | Path, *, title: str | None = None,
         gx, gy, gpsi = scenario.nominal_pose(v.goal)
         draw_car(ax, scenario, v.id, gx, gy, gpsi, fill=False, lw=1.3, ls=(0, (3, 2)), zorder=2.5,
                  label=str(v.id), arrow=False)
-        if v.on_arrival == "leave":
+        if not v.stays:
             fx, fy = front_axle(scenario.vehicle, gx, gy, gpsi)
             ax.annotate("", xy=(fx + 1.6 * math.cos(gpsi), fy + 1.6 * math.sin(gpsi)), xytext=(fx, fy),
                         arrowprops={"arrowstyle": "-|>", "color": dark, "lw": 1.4}, zorder=2.6,
@@ -361,10 +361,10 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
 # Fig. 9: snapshots of all cars
 # ------------------------------------------------------------------------------------------------------
 def present(data: PlotData, vid: int, t: float) -> bool:
-    """Whether car ``vid`` is on the lot at time t (a ``leave`` car is gone after its horizon)."""
-    tr = data.trajectories[vid]
-    mark = next(v.on_arrival for v in data.scenario.vehicles if v.id == vid)
-    return t <= tr.end_time + 1e-9 or mark == "stay"
+    """Whether car ``vid`` is on the lot at time t (:meth:`Scenario.present`: a ``leave`` car is gone
+    after its horizon, a ``stay`` car stays until the last one ends)."""
+    ends = {i: tr.end_time for i, tr in data.trajectories.items()}
+    return data.scenario.present(vid, t, ends)
 
 
 def pose_at(tr: CarTrajectory, t: float) -> tuple[float, float, float]:

@@ -8,10 +8,12 @@ from the bottom. Cell ``(x, y)`` covers ``[x L, (x+1) L] x [y L, (y+1) L]`` metr
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from cr_opt.errors import InputError
@@ -74,6 +76,24 @@ class Vehicle:
     goal: Pose2
     on_arrival: str = "leave"
 
+    @property
+    def stays(self) -> bool:
+        """Whether the car remains on its goal after it arrives (``stay``) rather than leaving the map."""
+        return self.on_arrival == "stay"
+
+    def present_until(self, own_end: float, last_end: float) -> float:
+        """Until when the car is on the map (:func:`present_until`)."""
+        return present_until(self.on_arrival, own_end, last_end)
+
+
+def present_until(on_arrival: str, own_end: float, last_end: float) -> float:
+    """THE stay/leave presence rule, written once: until when a car is on the map, given the end of its own
+    horizon and the end of the longest horizon (times, grid steps or elements alike). A ``leave`` car is
+    gone after its own end; a ``stay`` car stands on its goal until the last horizon ends."""
+    if on_arrival not in ON_ARRIVAL:
+        raise ValueError(f"unknown on_arrival {on_arrival!r}: use one of {ON_ARRIVAL}")
+    return max(own_end, last_end) if on_arrival == "stay" else own_end
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -100,6 +120,25 @@ class Scenario:
     @property
     def n_vehicles(self) -> int:
         return len(self.vehicles)
+
+    def car(self, vid: int) -> Vehicle:
+        """The car with id ``vid``. (``Scenario.vehicle`` is the body and limits, shared by all cars.)"""
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(f"scenario {self.name}: no car with id {vid!r} (its cars are "
+                       f"{[v.id for v in self.vehicles]})")
+
+    def present_until(self, vid: int, ends: Mapping[int, float]) -> float:
+        """Until when car ``vid`` is on the map, given the horizon end of every car in ``ends`` (car id ->
+        time, or grid steps, or elements): :meth:`Vehicle.present_until` with the longest of ``ends``."""
+        return self.car(vid).present_until(ends[vid], max(ends.values()))
+
+    def present(self, vid: int, t: Any, ends: Mapping[int, float], tol: float = 1e-9) -> Any:
+        """Whether car ``vid`` is on the map at time(s) ``t`` (a number or an array) under the stay/leave
+        rule (:meth:`present_until`); a bool for a number, a bool array for an array."""
+        on = np.asarray(t) <= self.present_until(vid, ends) + tol
+        return bool(on) if on.ndim == 0 else on
 
     def is_wall(self, cell: Cell) -> bool:
         """True for wall cells and for cells off the map."""
@@ -145,6 +184,7 @@ class Scenario:
                 raise ScenarioError(self.source, f"on_arrival[{k}]", f"unknown mark {m!r}",
                                     f"use one of {ON_ARRIVAL}")
         cars = tuple(replace(v, on_arrival=m) for v, m in zip(self.vehicles, marks))
+        _check_stay_goals(self.source, cars, field_of=lambda k: f"on_arrival[{k}]")
         return replace(self, vehicles=cars)
 
     def subset(self, n: int) -> Scenario:
@@ -226,6 +266,9 @@ def _interval(source: str, fld: str, value: Any) -> tuple[float, float]:
             or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)):
         raise ScenarioError(source, fld, f"expected [low, high], got {value!r}", "write it as [low, high]")
     lo, hi = float(value[0]), float(value[1])
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ScenarioError(source, fld, f"expected finite numbers, got {list(value)!r}",
+                            "give finite limits (NaN and infinity are not allowed)")
     if not lo < hi:
         raise ScenarioError(source, fld, f"low {lo} is not below high {hi}", "swap or widen the interval")
     return (lo, hi)
@@ -339,8 +382,42 @@ def scenario_from_dict(data: Any, source: str = "<dict>") -> Scenario:
         obstacles = _obstacles(source, data["obstacles"])
     else:
         obstacles = obstacles_from_walls(rows, cell_size)
-    return Scenario(name=name, cell_size=cell_size, map=tuple(rows), vehicles=tuple(cars),
-                    obstacles=obstacles, bounds=bounds, vehicle=params, source=source)
+    _check_stay_goals(source, cars, field_of=lambda k: f"vehicles[{k}].goal")
+    sc = Scenario(name=name, cell_size=cell_size, map=tuple(rows), vehicles=tuple(cars),
+                  obstacles=obstacles, bounds=bounds, vehicle=params, source=source)
+    _check_poses_in_bounds(sc, derived="bounds" not in data)
+    return sc
+
+
+def _check_stay_goals(source: str, cars, field_of) -> None:
+    """Two ``stay`` cars cannot both end parked on one cell (no joint plan could exist)."""
+    owner: dict[Cell, int] = {}
+    for k, v in enumerate(cars):
+        if not v.stays:
+            continue
+        for c in (v.goal.front, v.goal.back):
+            if c in owner:
+                j = owner[c]
+                raise ScenarioError(source, field_of(k), f"cell {list(c)} is also the goal of vehicles[{j}] "
+                                    f"(id {cars[j].id}), and both cars stay", "give cars that stay distinct "
+                                    "goal cells, or mark one of them on_arrival: leave")
+            owner[c] = k
+
+
+def _check_poses_in_bounds(sc: Scenario, derived: bool, tol: float = 1e-9) -> None:
+    """Every car's start and goal rear-axle point (Scenario.nominal_pose) must lie in the bounds box."""
+    (x0, x1), (y0, y1) = sc.bounds["x"], sc.bounds["y"]
+    for k, v in enumerate(sc.vehicles):
+        for what, state in (("start", v.start), ("goal", v.goal)):
+            x, y, _ = sc.nominal_pose(state)
+            if not (x0 - tol <= x <= x1 + tol and y0 - tol <= y <= y1 + tol):
+                fix = ("the vehicle's wheelbase puts the rear axle off the free cells; use a shorter wheelbase "
+                       "or give bounds" if derived else
+                       "widen bounds to hold every car's start and goal rear-axle point, or leave bounds out "
+                       "(the free cells' box)")
+                raise ScenarioError(sc.source, "bounds", f"the {what} rear-axle point ({x:.4g}, {y:.4g}) of "
+                                    f"vehicles[{k}] (id {v.id}) lies outside x [{x0:g}, {x1:g}], "
+                                    f"y [{y0:g}, {y1:g}]", fix)
 
 
 def _vehicle_params(source: str, spec: Any) -> VehicleParams:
@@ -377,6 +454,9 @@ def _obstacles(source: str, spec: Any) -> tuple[tuple[tuple[float, float], ...],
             if (not isinstance(p, (list, tuple)) or len(p) != 2
                     or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in p)):
                 raise ScenarioError(source, f"{fld}[{j}]", f"expected a vertex [x, y], got {p!r}")
+            if not all(math.isfinite(c) for c in p):
+                raise ScenarioError(source, f"{fld}[{j}]", f"vertex {list(p)!r} is not finite",
+                                    "give finite coordinates in metres (NaN and infinity are not allowed)")
             pts.append((float(p[0]), float(p[1])))
         if not _is_convex_ccw(pts):
             raise ScenarioError(source, fld, "polygon is not convex and counter-clockwise",

@@ -122,34 +122,39 @@ def _pose_at(tr: CarTrajectory, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return np.interp(tc, tr.t, tr.x), np.interp(tc, tr.t, tr.y), np.interp(tc, tr.t, psi)
 
 
-def vehicle_clearance(scenario: Scenario, trajs: Mapping[int, CarTrajectory], threshold: float):
-    """Car-car distances at common times under the stay/leave rules. Returns (worst, per-pair, violations)."""
-    marks = {v.id: v.on_arrival for v in scenario.vehicles}
+def pair_times(scenario: Scenario, trajs: Mapping[int, CarTrajectory]):
+    """Every pair (i, j), i < j, with the common sample times at which both cars are on the map under the
+    stay/leave rule (:meth:`Scenario.present`, each car's horizon ending at its last sample)."""
     ids = sorted(trajs)
+    ends = {i: float(trajs[i].t[-1]) for i in ids}
     t_all = np.unique(np.concatenate([trajs[i].t for i in ids]))
     t_all = t_all[np.concatenate([[True], np.diff(t_all) > 1e-9])]
+    on = {i: scenario.present(i, t_all, ends) for i in ids}
+    for a_i, i in enumerate(ids):
+        for j in ids[a_i + 1:]:
+            yield i, j, t_all[on[i] & on[j]]
+
+
+def vehicle_clearance(scenario: Scenario, trajs: Mapping[int, CarTrajectory], threshold: float):
+    """Car-car distances at common times under the stay/leave rules. Returns (worst, per-pair, violations)."""
     worst: dict[str, Any] = {"value": math.inf}
     pairs: dict[str, float] = {}
     violations: list[dict[str, Any]] = []
     eps = 1e-9
-    for a_i, i in enumerate(ids):
-        for j in ids[a_i + 1:]:
-            ti, tj = trajs[i], trajs[j]
-            present = ((t_all <= ti.t[-1] + eps) | (marks[i] == "stay")) & \
-                      ((t_all <= tj.t[-1] + eps) | (marks[j] == "stay"))
-            t = t_all[present]
-            if t.size == 0:
-                continue
-            Bi = body_polygons(scenario.vehicle, *_pose_at(ti, t))
-            Bj = body_polygons(scenario.vehicle, *_pose_at(tj, t))
-            d = polygon_distances(Bi, Bj)
-            k = int(np.argmin(d))
-            pairs[f"{i}-{j}"] = float(d[k])
-            if d[k] < worst["value"]:
-                worst = {"value": float(d[k]), "pair": [i, j], "t": float(t[k]),
-                         "after_end": [bool(t[k] > ti.t[-1] + eps), bool(t[k] > tj.t[-1] + eps)]}
-            for iv in _intervals(t, d < threshold, d):
-                violations.append({"pair": [i, j], **iv})
+    for i, j, t in pair_times(scenario, trajs):
+        if t.size == 0:
+            continue
+        ti, tj = trajs[i], trajs[j]
+        Bi = body_polygons(scenario.vehicle, *_pose_at(ti, t))
+        Bj = body_polygons(scenario.vehicle, *_pose_at(tj, t))
+        d = polygon_distances(Bi, Bj)
+        k = int(np.argmin(d))
+        pairs[f"{i}-{j}"] = float(d[k])
+        if d[k] < worst["value"]:
+            worst = {"value": float(d[k]), "pair": [i, j], "t": float(t[k]),
+                     "after_end": [bool(t[k] > ti.t[-1] + eps), bool(t[k] > tj.t[-1] + eps)]}
+        for iv in _intervals(t, d < threshold, d):
+            violations.append({"pair": [i, j], **iv})
     return worst, pairs, violations
 
 
@@ -165,20 +170,12 @@ def clearance_series(scenario: Scenario, trajectories: Mapping[int, CarTrajector
         for poly in obstacles:
             d = np.minimum(d, polygon_distances(bodies, poly))
         static[vid] = (np.asarray(tr.t), d)
-    marks = {v.id: v.on_arrival for v in scenario.vehicles}
-    ids = sorted(trajs)
-    t_all = np.unique(np.concatenate([trajs[i].t for i in ids]))
     pairs = {}
-    for a_i, i in enumerate(ids):
-        for j in ids[a_i + 1:]:
-            ti, tj = trajs[i], trajs[j]
-            m = (((t_all <= ti.t[-1] + 1e-9) | (marks[i] == "stay"))
-                 & ((t_all <= tj.t[-1] + 1e-9) | (marks[j] == "stay")))
-            t = t_all[m]
-            if t.size:
-                d = polygon_distances(body_polygons(scenario.vehicle, *_pose_at(ti, t)),
-                                      body_polygons(scenario.vehicle, *_pose_at(tj, t)))
-                pairs[(i, j)] = (t, d)
+    for i, j, t in pair_times(scenario, trajs):
+        if t.size:
+            d = polygon_distances(body_polygons(scenario.vehicle, *_pose_at(trajs[i], t)),
+                                  body_polygons(scenario.vehicle, *_pose_at(trajs[j], t)))
+            pairs[(i, j)] = (t, d)
     return static, pairs
 
 
@@ -299,9 +296,8 @@ def check_goals(scenario: Scenario, trajs: Mapping[int, CarTrajectory], *, headi
     """Whether each car ends with its axles in its goal cells, aligned and at rest."""
     L = scenario.cell_size
     out: dict[int, dict[str, Any]] = {}
-    cars = {v.id: v for v in scenario.vehicles}
     for vid, tr in trajs.items():
-        goal = cars[vid].goal
+        goal = scenario.car(vid).goal
         x, y, psi = float(tr.x[-1]), float(tr.y[-1]), float(tr.psi[-1])
         fx, fy = (float(q) for q in front_axle(scenario.vehicle, x, y, psi))
 
@@ -326,9 +322,8 @@ def check_goals(scenario: Scenario, trajs: Mapping[int, CarTrajectory], *, headi
 def check_starts(scenario: Scenario, trajs: Mapping[int, CarTrajectory], tol: float = 1e-3):
     """Whether each car's first sample is its start: the nominal pose of its start cells, at rest."""
     out: dict[int, dict[str, Any]] = {}
-    cars = {v.id: v for v in scenario.vehicles}
     for vid, tr in trajs.items():
-        x, y, psi = scenario.nominal_pose(cars[vid].start)
+        x, y, psi = scenario.nominal_pose(scenario.car(vid).start)
         pos_err = math.hypot(float(tr.x[0]) - x, float(tr.y[0]) - y)
         psi_err = abs(_wrap(float(tr.psi[0]) - psi))
         rest = max(abs(float(tr.v[0])), abs(float(tr.delta[0])))
@@ -425,7 +420,7 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
                              "max_drift": _r(dyn[vid]["max_drift"]),
                              "bounds_ok": all(r["ok"] for r in b_per_car[vid].values()),
                              "goal_ok": goals[vid]["ok"], "end_time": _r(trajs[vid].t[-1], 4),
-                             "on_arrival": next(v.on_arrival for v in scenario.vehicles if v.id == vid),
+                             "on_arrival": scenario.car(vid).on_arrival,
                              "dynamics": dyn[vid], "bounds": b_per_car[vid], "goal": goals[vid],
                              "start": starts[vid]}
     worst_static = {k: (_r(v) if isinstance(v, float) else v) for k, v in s_worst.items()}

@@ -3,10 +3,18 @@
 import copy
 import math
 
+import numpy as np
 import pytest
 import yaml
 
-from cr_opt.scenario import SCENARIO_DIR, ScenarioError, load_scenario, obstacles_from_walls, scenario_from_dict
+from cr_opt.scenario import (
+    SCENARIO_DIR,
+    ScenarioError,
+    load_scenario,
+    obstacles_from_walls,
+    present_until,
+    scenario_from_dict,
+)
 
 BASE = yaml.safe_load((SCENARIO_DIR / "parking_4v.yaml").read_text())
 
@@ -88,6 +96,20 @@ def broken(mutate):
     (lambda d: d.__setitem__("colour", 1), "colour", "unknown field"),
     (lambda d: d["vehicle"].__setitem__("v", [2, -2]), "vehicle.v", "not below"),
     (lambda d: d["obstacles"][0].reverse(), "obstacles[0]", "counter-clockwise"),
+    (lambda d: d["obstacles"][0][1].__setitem__(0, float("nan")), "obstacles[0][1]", "not finite"),
+    (lambda d: d["obstacles"][2][3].__setitem__(1, float("inf")), "obstacles[2][3]", "not finite"),
+    (lambda d: d["bounds"].__setitem__("x", [2.5, float("inf")]), "bounds.x", "finite"),
+    (lambda d: d["bounds"].__setitem__("y", [float("nan"), 27.5]), "bounds.y", "finite"),
+    (lambda d: d["vehicle"].__setitem__("delta", [-float("inf"), 0.85]), "vehicle.delta", "finite"),
+    # car 0 starts with its rear axle at (16.25, 18.75): a box up to y = 18 leaves it out
+    (lambda d: d["bounds"].__setitem__("y", [7.5, 18.0]), "bounds",
+     "start rear-axle point (16.25, 18.75) of vehicles[0] (id 0) lies outside x [2.5, 32.5], y [7.5, 18]"),
+    # car 0's goal rear axle is at x = 28.75
+    (lambda d: d["bounds"].__setitem__("x", [2.5, 28.0]), "bounds",
+     "goal rear-axle point (28.75, 16.25) of vehicles[0] (id 0)"),
+    # cars 1 and 3 both stay; car 3's goal now overlaps car 1's
+    (lambda d: d["vehicles"][3]["goal"].update(front=[6, 4], back=[6, 5]), "vehicles[3].goal",
+     "cell [6, 4] is also the goal of vehicles[1] (id 1), and both cars stay"),
 ])
 def test_validation_errors_name_file_and_field(mutate, field, words, tmp_path):
     path = tmp_path / "bad.yaml"
@@ -107,3 +129,48 @@ def test_round_trip_through_dict():
     s = load_scenario("parking_4v")
     s2 = scenario_from_dict(s.to_dict())
     assert s2.vehicles == s.vehicles and s2.obstacles == s.obstacles and s2.vehicle == s.vehicle
+
+
+def test_bounds_error_names_the_fix():
+    d = broken(lambda d: d["bounds"].__setitem__("y", [12.0, 27.5]))
+    with pytest.raises(ScenarioError, match=r"\(fix: widen bounds"):
+        scenario_from_dict(d)
+
+
+def test_stay_goals_may_share_a_cell_with_a_leave_goal_but_not_with_a_stay_goal():
+    d = broken(lambda d: d["vehicles"][3]["goal"].update(front=[6, 4], back=[6, 5]))
+    d["vehicles"][3]["on_arrival"] = "leave"  # it drives through and leaves: allowed
+    s = scenario_from_dict(d)
+    with pytest.raises(ScenarioError, match=r"on_arrival\[3\]: cell \[6, 4\] is also the goal of vehicles\[1\]"):
+        s.with_arrival("stay")
+    assert s.with_arrival("leave").vehicles[3].on_arrival == "leave"
+
+
+def test_car_lookup_by_id():
+    d = copy.deepcopy(BASE)
+    for k, v in enumerate(d["vehicles"]):
+        v["id"] = 10 + k
+    s = scenario_from_dict(d)
+    assert s.car(12) is s.vehicles[2]
+    with pytest.raises(KeyError, match=r"no car with id 2 \(its cars are \[10, 11, 12, 13\]\)"):
+        s.car(2)
+
+
+def test_presence_rule_stay_until_the_last_end_leave_until_its_own():
+    s = load_scenario("parking_4v")  # cars 0 and 2 leave, 1 and 3 stay
+    ends = {0: 7.0, 1: 4.0, 2: 9.5, 3: 3.0}
+    assert s.present_until(0, ends) == 7.0 and s.present_until(2, ends) == 9.5
+    assert s.present_until(1, ends) == 9.5 and s.present_until(3, ends) == 9.5
+    t = np.array([0.0, 3.0, 5.0, 7.0, 8.0, 9.5, 10.0])
+    np.testing.assert_array_equal(s.present(0, t, ends), [1, 1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(s.present(3, t, ends), [1, 1, 1, 1, 1, 1, 0])
+    assert s.present(1, 9.5, ends) is True and s.present(0, 7.0 + 1e-12, ends) is True
+    assert s.present(0, 7.01, ends) is False
+    # the rule for a pair alone: both present up to the pair's own extent
+    pair = {1: 4.0, 3: 3.0}
+    assert min(s.present_until(1, pair), s.present_until(3, pair)) == 4.0
+    assert s.vehicles[1].stays and not s.vehicles[0].stays
+    assert s.vehicles[0].present_until(2.0, 5.0) == 2.0 and s.vehicles[1].present_until(2.0, 5.0) == 5.0
+    assert present_until("stay", 3, 7) == 7 and present_until("leave", 3, 7) == 3  # grid steps, elements
+    with pytest.raises(ValueError, match="unknown on_arrival 'park'"):
+        present_until("park", 1.0, 2.0)
