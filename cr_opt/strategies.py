@@ -9,6 +9,7 @@ rules (walls, collisions) is ``cr-plan --check``, which lives with the grid core
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,12 +162,63 @@ def validate_strategies_dict(data: Any, source: str = "<dict>") -> Strategies:
                                   f"{_fmt(poses[-1])}, not its goal {_fmt(car.goal)}")
         states[car.id], arrived[car.id] = poses, arr
     complete = data.get("complete")
-    if complete is not None and bool(complete) != all(arrived.values()):
-        raise StrategiesError(source, "complete", f"says {complete} but arrived flags are {arrived}")
+    if complete is not None and not isinstance(complete, bool):
+        raise StrategiesError(source, "complete", f"expected true or false, got {complete!r}")
+    if complete is not None and complete != all(arrived.values()):
+        raise StrategiesError(source, "complete", f"says {complete} but arrived flags are {arrived}",
+                              "complete is true exactly when every car arrived")
+    makespan = max(len(seq) - 1 for seq in states.values())
+    collisions = _count(source, "collisions", data.get("collisions", 0), "the number of collisions on the "
+                        "way (0 if none)")
+    _check_makespan(source, "makespan", data.get("makespan"), makespan)
+    for key in ("steps",):  # cr-rollout's env steps
+        if key in data:
+            _count(source, key, data[key], "a whole number of grid steps")
+    if "looped" in data and not isinstance(data["looped"], bool):
+        raise StrategiesError(source, "looped", f"expected true or false, got {data['looped']!r}")
+    _check_source_numbers(source, src, makespan)
     known = {"format", "scenario", "vehicles", "complete", "source", "collisions", "makespan"}
     extra = {k: val for k, val in data.items() if k not in known}
     return Strategies(scenario=scenario, states=states, arrived=arrived, source=dict(src),
-                      collisions=int(data.get("collisions", 0)), extra=extra)
+                      collisions=collisions, extra=extra)
+
+
+def _count(source: str, fld: str, value: Any, fix: str, allow_none: bool = False) -> int | None:
+    """A non-negative integer (not a bool, not a float such as 3.0)."""
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise StrategiesError(source, fld, f"expected a non-negative integer, got {value!r}", fix)
+    return value
+
+
+def _check_makespan(source: str, fld: str, value: Any, makespan: int) -> None:
+    if value is None:
+        return
+    _count(source, fld, value, "the number of grid steps until the longest states list ends")
+    if value != makespan:
+        raise StrategiesError(source, fld, f"says {value} but the longest states list has {makespan} steps",
+                              f"set it to {makespan} (the number of grid steps until the longest list ends)")
+
+
+# numbers the producers put into ``source``: (field, allow null)
+_SOURCE_COUNTS = (("total_moves", False), ("expanded", False), ("generated", False), ("seed", True),
+                  ("train_seed", True), ("frames", True), ("agent_steps", True))
+
+
+def _check_source_numbers(source: str, src: dict[str, Any], makespan: int) -> None:
+    """The numbers of ``source`` (planner: makespan, total_moves, expanded, generated, seconds, optimal;
+    dqn: makespan, seed, train_seed, frames, agent_steps), where present."""
+    _check_makespan(source, "source.makespan", src.get("makespan"), makespan)
+    for key, nullable in _SOURCE_COUNTS:
+        if key in src:
+            _count(source, f"source.{key}", src[key], "a whole number, at least 0", allow_none=nullable)
+    if "seconds" in src:
+        sec = src["seconds"]
+        if (not isinstance(sec, (int, float)) or isinstance(sec, bool) or not math.isfinite(sec) or sec < 0):
+            raise StrategiesError(source, "source.seconds", f"expected a non-negative number, got {sec!r}")
+    if "optimal" in src and not isinstance(src["optimal"], bool):
+        raise StrategiesError(source, "source.optimal", f"expected true or false, got {src['optimal']!r}")
 
 
 def _pose(s: dict) -> Pose2:
