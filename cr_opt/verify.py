@@ -17,12 +17,22 @@ grids starting at t = 0) and ``d_min``. The checks:
   ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
   ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
   given rear-axle positions is the drift; it must stay under ``drift_tol`` (0.1 m).
+* **kinematics** - the given v and delta must agree with the motion of the poses: on every sample
+  interval of length h, the rear axle's displacement along the mid-interval heading, divided by h, must
+  match the mean of v at its ends (no-slip: the sideways displacement / h must be ~0 too), and the heading
+  rate dpsi / h must match v tan(delta) / wheelbase at the interval's mean v and delta. Tolerances: speed
+  ``kin_v_tol`` (0.05 m/s) + (a_max - a_min) h / 8, heading rate ``kin_yaw_tol`` (0.05 rad/s) +
+  ((omega_max - omega_min) |v|_max / cos^2(delta_max) + (a_max - a_min) tan(delta_max)) h / (8 wheelbase);
+  the h terms bound the midpoint error where a held input switches inside the interval (0.019 m/s and
+  0.037 rad/s at h = 0.05 s with the paper's car). Solved trajectories measure below 0.01 m/s and 0.01
+  rad/s; v negated, zeroed or scaled 1.5x, or delta halved, miss by 10x or more.
 * **starts** - every car's first sample is the nominal pose of its start cells, at rest (1e-3).
 * **goals** - every car ends with its rear axle in the back cell of its goal, its front axle in the front
   cell, its heading within ``heading_tol`` of the goal heading, and |v|, |delta| under their tolerances.
 
 :func:`verify` returns a JSON-ready dict with the ``cr-trajectories/1`` keys ``passed``,
-``min_clearance_static``, ``min_clearance_vehicles``, ``max_drift``, ``bounds_ok``, ``goals_ok``, and
+``min_clearance_static``, ``min_clearance_vehicles``, ``max_drift``, ``bounds_ok``, ``goals_ok``, besides
+``kinematics_ok`` with ``max_speed_error`` (m/s) and ``max_yaw_rate_error`` (rad/s), and
 ``details`` (where and when the worst clearances occur, which bounds failed, per-car numbers). Between
 samples a body point moves at most ``details.sample_motion_bound`` metres, which bounds how much a
 clearance can dip between two samples.
@@ -44,7 +54,8 @@ from cr_opt.scenario import Scenario
 SAMPLES_PER_STEP = 20
 HOLDS = ("zoh", "foh")
 DEFAULTS = dict(clearance_tol=1e-3, bound_tol=1e-6, drift_tol=0.1, heading_tol=math.pi / 10,
-                goal_v_tol=0.05, goal_delta_tol=0.05, hold="zoh", hold_period=None)
+                goal_v_tol=0.05, goal_delta_tol=0.05, hold="zoh", hold_period=None, kin_v_tol=0.05,
+                kin_yaw_tol=0.05)
 
 
 class VerifyInputError(ValueError):
@@ -284,6 +295,42 @@ def check_dynamics(scenario: Scenario, trajs: Mapping[int, CarTrajectory], hold:
     return per_car
 
 
+def check_kinematics(scenario: Scenario, trajs: Mapping[int, CarTrajectory], v_tol: float = 0.05,
+                     yaw_tol: float = 0.05) -> dict[int, dict[str, Any]]:
+    """Whether each car's v and delta agree with the motion of its poses (see the module docstring).
+
+    Per car: the largest speed error (|mean v - displacement along the heading / h|), sideways speed and
+    heading-rate error (|dpsi / h - v tan(delta) / wheelbase|), each with the time of its interval, the
+    tolerances on the worst intervals, and ``ok``."""
+    p = scenario.vehicle
+    a_span, w_span = p.a[1] - p.a[0], p.omega[1] - p.omega[0]
+    v_abs = max(abs(p.v[0]), abs(p.v[1]))
+    d_abs = max(abs(p.delta[0]), abs(p.delta[1]))
+    yaw_kink = (w_span * v_abs / math.cos(d_abs) ** 2 + a_span * math.tan(d_abs)) / (8 * p.wheelbase)
+    out: dict[int, dict[str, Any]] = {}
+    for vid, tr in trajs.items():
+        t = np.asarray(tr.t, float)
+        h = np.diff(t)
+        psi = np.unwrap(np.asarray(tr.psi, float))
+        dx, dy = np.diff(np.asarray(tr.x, float)), np.diff(np.asarray(tr.y, float))
+        pm = 0.5 * (psi[1:] + psi[:-1])
+        along = (dx * np.cos(pm) + dy * np.sin(pm)) / h
+        side = (-dx * np.sin(pm) + dy * np.cos(pm)) / h
+        vm = 0.5 * (np.asarray(tr.v[1:]) + np.asarray(tr.v[:-1]))
+        dm = 0.5 * (np.asarray(tr.delta[1:]) + np.asarray(tr.delta[:-1]))
+        v_err = np.maximum(np.abs(vm - along), np.abs(side))
+        yaw_err = np.abs(np.diff(psi) / h - vm * np.tan(dm) / p.wheelbase)
+        tol_v = v_tol + a_span * h / 8
+        tol_yaw = yaw_tol + yaw_kink * h
+        kv, ky = int(np.argmax(v_err / tol_v)), int(np.argmax(yaw_err / tol_yaw))
+        out[vid] = {"max_speed_error": float(v_err.max()), "max_side_speed": float(np.abs(side).max()),
+                    "max_yaw_rate_error": float(yaw_err.max()),
+                    "t_speed": _r(t[kv], 4), "t_yaw_rate": _r(t[ky], 4),
+                    "speed_tol": _r(tol_v[kv]), "yaw_rate_tol": _r(tol_yaw[ky]),
+                    "ok": bool(v_err[kv] <= tol_v[kv] and yaw_err[ky] <= tol_yaw[ky])}
+    return out
+
+
 # ------------------------------------------------------------------------------------------------------
 # goals
 # ------------------------------------------------------------------------------------------------------
@@ -367,6 +414,7 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
     v_worst, v_pairs, v_viol = vehicle_clearance(scenario, trajs, threshold)
     b_per_car, b_failed = check_bounds(scenario, trajs, opt["bound_tol"])
     dyn = check_dynamics(scenario, trajs, opt["hold"], opt["hold_period"])
+    kin = check_kinematics(scenario, trajs, opt["kin_v_tol"], opt["kin_yaw_tol"])
     goals = check_goals(scenario, trajs, heading_tol=opt["heading_tol"], v_tol=opt["goal_v_tol"],
                         delta_tol=opt["goal_delta_tol"], tol=opt["bound_tol"])
     starts = check_starts(scenario, trajs)
@@ -388,6 +436,9 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
     bounds_ok = not b_failed
     drift_ok = max_drift < opt["drift_tol"]
     goals_ok = all(g["ok"] for g in goals.values()) and not missing
+    kinematics_ok = all(k["ok"] for k in kin.values())
+    max_speed_error = max(k["max_speed_error"] for k in kin.values())
+    max_yaw_rate_error = max(k["max_yaw_rate_error"] for k in kin.values())
     if not static_ok:
         problems.append(f"car {s_worst['vehicle']} comes within {min_static:.4f} m of obstacle "
                         f"{s_worst['obstacle']} at t = {s_worst['t']:.2f} s (d_min = {d_min})")
@@ -402,13 +453,20 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
         vid = max(dyn, key=lambda k: dyn[k]["max_drift"])
         problems.append(f"car {vid}: integrating its inputs drifts {max_drift:.3f} m from its positions "
                         f"(t = {dyn[vid]['t']} s; limit {opt['drift_tol']} m)")
+    for vid, k in kin.items():
+        if not k["ok"]:
+            problems.append(f"car {vid}: v and delta disagree with its poses (speed error "
+                            f"{k['max_speed_error']:.3f} m/s near t = {k['t_speed']} s, tolerance {k['speed_tol']}; "
+                            f"heading-rate error {k['max_yaw_rate_error']:.3f} rad/s near t = {k['t_yaw_rate']} s, "
+                            f"tolerance {k['yaw_rate_tol']})")
     for vid, g in goals.items():
         if not g["ok"]:
             why = [k for k in ("rear_in_back_cell", "front_in_front_cell", "heading_ok", "at_rest")
                    if not g[k]]
             problems.append(f"car {vid} does not end in its goal: {', '.join(why)} failed")
 
-    passed = bool(sampling_ok and static_ok and vehicles_ok and bounds_ok and drift_ok and goals_ok and starts_ok)
+    passed = bool(sampling_ok and static_ok and vehicles_ok and bounds_ok and drift_ok and goals_ok and starts_ok
+                  and kinematics_ok)
     p = scenario.vehicle
     motion = 0.0
     for tr in trajs.values():
@@ -421,7 +479,9 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
                              "bounds_ok": all(r["ok"] for r in b_per_car[vid].values()),
                              "goal_ok": goals[vid]["ok"], "end_time": _r(trajs[vid].t[-1], 4),
                              "on_arrival": scenario.car(vid).on_arrival,
-                             "dynamics": dyn[vid], "bounds": b_per_car[vid], "goal": goals[vid],
+                             "dynamics": dyn[vid], "kinematics": {k: (_r(v) if isinstance(v, float) else v)
+                                                                  for k, v in kin[vid].items()},
+                             "bounds": b_per_car[vid], "goal": goals[vid],
                              "start": starts[vid]}
     worst_static = {k: (_r(v) if isinstance(v, float) else v) for k, v in s_worst.items()}
     worst_vehicles = ({k: (_r(v) if isinstance(v, float) else v) for k, v in v_worst.items()}
@@ -436,6 +496,9 @@ def verify(scenario: Scenario, trajectories: Mapping[int, CarTrajectory] | Itera
         "sampling_ok": sampling_ok,
         "starts_ok": starts_ok,
         "drift_ok": drift_ok,
+        "kinematics_ok": kinematics_ok,
+        "max_speed_error": _r(max_speed_error),
+        "max_yaw_rate_error": _r(max_yaw_rate_error),
         "clearance_ok": bool(static_ok and vehicles_ok),
         "d_min": d_min,
         "problems": problems,
@@ -469,7 +532,8 @@ def summary_lines(report: dict[str, Any], max_problems: int = 8) -> list[str]:
     lines = [f"verification {ok}: clearance static {num(report['min_clearance_static'])}, vehicles "
              f"{num(report['min_clearance_vehicles'])} (d_min {report.get('d_min', '?')}), max drift "
              f"{num(report['max_drift'])}, bounds {'ok' if report['bounds_ok'] else 'VIOLATED'}, goals "
-             f"{'ok' if report['goals_ok'] else 'NOT REACHED'}"]
+             f"{'ok' if report['goals_ok'] else 'NOT REACHED'}"
+             + ("" if report.get("kinematics_ok", True) else ", v/delta DISAGREE with the poses")]
     probs = report.get("problems", [])
     lines += [f"  - {p}" for p in probs[:max_problems]]
     if len(probs) > max_problems:

@@ -240,3 +240,64 @@ def test_wrong_start_detected():
     assert not rep["starts_ok"] and not rep["passed"]
     assert rep["details"]["per_car"]["0"]["start"]["position_error"] == pytest.approx(0.5)
     assert any("start pose" in p for p in rep["problems"])
+
+
+# -- v and delta against the poses, on real solutions --------------------------------------------------
+SOLVED = ("solved_1v_diagonal.json", "solved_2v_conflict.json")  # cr-opt solve of opt_1v_diagonal / 2v_conflict
+
+
+def solved(name):
+    from opt_helpers import DATA
+
+    from cr_opt.trajectories import load_trajectories
+
+    T = load_trajectories(DATA / name)
+    return T, {"d_min": T.config["d_min"], "Ts": T.Ts, "hold_period": T.input_hold["period"]}
+
+
+@pytest.mark.parametrize("name", SOLVED)
+def test_real_solutions_pass_the_kinematics_check(name):
+    T, kw = solved(name)
+    rep = verify(T.scenario, T.vehicles, **kw)
+    assert rep["passed"] and rep["kinematics_ok"], rep["problems"]
+    assert rep["max_speed_error"] < 0.01 and rep["max_yaw_rate_error"] < 0.01
+    for vid in T.vehicles:
+        k = rep["details"]["per_car"][str(vid)]["kinematics"]
+        assert k["ok"] and k["max_side_speed"] < 0.01 and k["speed_tol"] >= 0.05
+
+
+FAULTS = {
+    "v negated": lambda tr: dataclasses.replace(tr, v=-tr.v),
+    "v zeroed": lambda tr: dataclasses.replace(tr, v=np.zeros_like(tr.v)),
+    "v x1.5": lambda tr: dataclasses.replace(tr, v=1.5 * tr.v),
+    "delta halved": lambda tr: dataclasses.replace(tr, delta=0.5 * tr.delta),
+}
+
+
+@pytest.mark.parametrize("name", SOLVED)
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_planted_speed_and_steering_faults_fail(name, fault):
+    T, kw = solved(name)
+    car = max(T.vehicles, key=lambda i: np.abs(np.diff(np.unwrap(T.vehicles[i].psi))).sum())  # the one that turns
+    trajs = {i: (FAULTS[fault](tr) if i == car else tr) for i, tr in T.vehicles.items()}
+    rep = verify(T.scenario, trajs, **kw)
+    assert not rep["passed"] and not rep["kinematics_ok"]
+    assert not rep["details"]["per_car"][str(car)]["kinematics"]["ok"]
+    assert all(rep["details"]["per_car"][str(i)]["kinematics"]["ok"] for i in trajs if i != car)
+    # the other checks do not see it: positions and inputs are untouched, the drift stays tiny
+    assert rep["drift_ok"] and rep["clearance_ok"] and rep["starts_ok"]
+    big = rep["max_speed_error"] > 0.5 if fault.startswith("v") else rep["max_yaw_rate_error"] > 0.1
+    assert big, (rep["max_speed_error"], rep["max_yaw_rate_error"])
+    assert any(f"car {car}: v and delta disagree with its poses" in p for p in rep["problems"])
+    assert "v/delta DISAGREE" in summary_lines(rep)[0]
+
+
+def test_a_short_local_speed_fault_is_caught():
+    T, kw = solved("solved_2v_conflict.json")
+    tr = T.vehicles[0]
+    k = int(np.argmax(np.abs(tr.v)))
+    v = tr.v.copy()
+    v[k - 2:k + 3] = 0.0  # a quarter of a second of "standing still" while the poses move on
+    rep = verify(T.scenario, {**T.vehicles, 0: dataclasses.replace(tr, v=v)}, **kw)
+    assert not rep["kinematics_ok"] and rep["max_speed_error"] > 1.0
+    assert tr.t[k - 3] - 1e-6 <= rep["details"]["per_car"]["0"]["kinematics"]["t_speed"] <= tr.t[k + 2] + 1e-6
