@@ -1,6 +1,8 @@
-"""Exact planar geometry for verification and plots: car bodies at a pose, convex polygon distances.
+"""Exact planar geometry, written once: car bodies at a pose and signed convex polygon distances.
 
-Everything here is plain numpy and independent of the NLP. Polygons are ``(n, 2)`` arrays of vertices in
+The verifier, the plots, the OBCA stages (through the names :mod:`cr_opt.polytopes` re-exports) and the
+grid planner's body tables all use these functions. Everything here is plain numpy and independent of the
+NLP. Polygons are ``(n, 2)`` arrays of vertices in
 counter-clockwise order. The distance functions are *signed*: the Euclidean distance between two disjoint
 convex polygons, and minus the penetration depth (the shortest translation that separates them) when they
 overlap. Both are exact: the distance of two disjoint convex polygons is attained between a vertex of one
@@ -49,56 +51,57 @@ def body_radius(params: VehicleParams) -> float:
     return float(np.max(np.hypot(*body_corners(params).T)))
 
 
-def _as_batch(P: np.ndarray) -> np.ndarray:
-    P = np.asarray(P, float)
-    return P[None] if P.ndim == 2 else P
+def _batch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    P, Q = np.asarray(P, float), np.asarray(Q, float)
+    P = P[None] if P.ndim == 2 else P
+    Q = Q[None] if Q.ndim == 2 else Q
+    N = max(len(P), len(Q))
+    return np.broadcast_to(P, (N, *P.shape[1:])), np.broadcast_to(Q, (N, *Q.shape[1:]))
 
 
-def _point_segment_dist(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Min distance from each point to the boundary of each polygon: pts (N, n, 2), poly (N, m, 2) -> (N,)."""
-    a = poly  # segment starts (N, m, 2)
-    b = np.roll(poly, -1, axis=1)  # segment ends
-    ab = b - a  # (N, m, 2)
-    ap = pts[:, :, None, :] - a[:, None, :, :]  # (N, n, m, 2)
-    denom = np.maximum(np.sum(ab * ab, axis=-1), 1e-300)[:, None, :]  # (N, 1, m)
-    t = np.clip(np.sum(ap * ab[:, None], axis=-1) / denom, 0.0, 1.0)  # (N, n, m)
-    closest = a[:, None] + t[..., None] * ab[:, None]
-    d = np.linalg.norm(pts[:, :, None, :] - closest, axis=-1)
-    return d.min(axis=(1, 2))
+def _vertex_edge_dist(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Min distance from the vertices of P to the edges of Q: P (N, n, 2), Q (N, m, 2) -> (N,)."""
+    a = Q[:, None, :, :]  # edge starts (N, 1, m, 2)
+    ab = np.roll(Q, -1, axis=1)[:, None, :, :] - a
+    ap = P[:, :, None, :] - a  # (N, n, m, 2)
+    t = np.clip(np.sum(ap * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    d = ap - t[..., None] * ab
+    return np.sqrt(np.min(np.sum(d * d, -1), axis=(1, 2)))  # one square root per pair
 
 
-def _sat_overlap(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Smallest projection overlap over the edge normals of P and Q: (N,). Negative means separated."""
-    best = np.full(P.shape[0], np.inf)
-    for A in (P, Q):
-        e = np.roll(A, -1, axis=1) - A  # (N, k, 2)
-        nrm = np.stack([e[..., 1], -e[..., 0]], axis=-1)  # outward normal for CCW polygons
-        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-300)
-        pp = np.einsum("nkd,njd->nkj", nrm, P)  # projections of P's vertices on each normal
-        qq = np.einsum("nkd,njd->nkj", nrm, Q)
-        overlap = np.minimum(pp.max(-1) - qq.min(-1), qq.max(-1) - pp.min(-1))  # (N, k)
-        best = np.minimum(best, overlap.min(axis=1))
+def _sat_gap(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Largest separating-axis gap over the edge normals of P and Q: (N,). Positive: separated along that
+    axis; otherwise minus the penetration depth (the smallest overlap of the projections)."""
+    best = np.full(P.shape[0], -np.inf)
+    for R in (P, Q):
+        e = np.roll(R, -1, axis=1) - R  # (N, k, 2)
+        n = np.stack([e[..., 1], -e[..., 0]], -1)  # outward normals of a CCW polygon
+        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+        pp = np.einsum("nkd,njd->nkj", n, P)  # projections of P's vertices on each normal
+        qq = np.einsum("nkd,njd->nkj", n, Q)
+        gap = np.maximum(qq.min(-1) - pp.max(-1), pp.min(-1) - qq.max(-1))  # (N, k)
+        best = np.maximum(best, gap.max(axis=1))
     return best
 
 
 def polygon_distances(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Signed distances between convex polygons, batched.
+    """Signed distances between convex CCW polygons, batched: THE implementation (cr_opt.polytopes and the
+    grid planner's body tables use it too).
 
     ``P`` is ``(N, n, 2)`` or ``(n, 2)``, ``Q`` is ``(N, m, 2)`` or ``(m, 2)`` (broadcast over N). Returns
     ``(N,)``: the Euclidean distance where they are disjoint, minus the penetration depth where they overlap.
     """
-    P, Q = _as_batch(P), _as_batch(Q)
-    N = max(P.shape[0], Q.shape[0])
-    P = np.broadcast_to(P, (N,) + P.shape[1:])
-    Q = np.broadcast_to(Q, (N,) + Q.shape[1:])
-    overlap = _sat_overlap(P, Q)
-    dist = np.minimum(_point_segment_dist(P, Q), _point_segment_dist(Q, P))
-    return np.where(overlap > 0, -overlap, dist)
+    P, Q = _batch(P, Q)
+    gap = _sat_gap(P, Q)
+    dist = np.minimum(_vertex_edge_dist(P, Q), _vertex_edge_dist(Q, P))
+    return np.where(gap > 0, dist, gap)
 
 
-def polygon_distance(P: np.ndarray, Q: np.ndarray) -> float:
-    """Signed distance between two convex polygons (see :func:`polygon_distances`)."""
-    return float(polygon_distances(P, Q)[0])
+def polygon_distance(P: np.ndarray, Q: np.ndarray):
+    """Signed distance of convex polygons: a scalar for one pair (both ``(n, 2)``), else ``(N,)`` as
+    :func:`polygon_distances`."""
+    out = polygon_distances(P, Q)
+    return out[0] if np.ndim(P) == 2 and np.ndim(Q) == 2 else out
 
 
 def closest_points(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
