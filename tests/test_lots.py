@@ -240,3 +240,13 @@ def test_some_lots_have_a_joint_plan():
         res = plan(lot_scenario(lot), time_budget_s=10.0)
         assert res.found, (k, res.summary())
         assert check_strategies(res.strategies).ok
+
+
+def test_cr_lots_never_imports_torch(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import sys, cr_opt.lots; cr_opt.lots.main(['-n', '1', '--png', '-o', sys.argv[1]]); "
+            "assert 'torch' not in sys.modules and 'cr_torchrl' not in sys.modules, 'torch imported'")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
