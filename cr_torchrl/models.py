@@ -5,10 +5,11 @@ Parameter sharing with decentralised inputs (the paper's setup) is a single CNN 
 replay samples ``[B, 3, H, W]``. (TorchRL's ``MultiAgentConvNet(share_params=True, centralized=False)``
 computes the same function but insists on the agent dim, which per-car replay samples do not have.)
 
-Two shapes are configured through ``conf/model``:
+Two shapes are configured (``model=small``, the default, and ``model=nature``; fields in
+``cr_torchrl/config.py``, ModelConfig):
 
-* ``small``: a 2 x 2 / stride-2 convolution that embeds each grid cell (at 2 px per cell it sees exactly one
-  cell), one 3 x 3 convolution, then an MLP head. About 10k car-samples/s of training on one CPU thread.
+* ``small``: the fixed cell decoder (one-hot object class per grid cell), a 1 x 1 convolution per cell, a
+  3 x 3 / stride-2 convolution, then an MLP head. About 10k car-samples/s of training on one CPU thread.
 * ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
   strides, Linear 512), the paper's network.
 """
@@ -25,6 +26,7 @@ from torchrl.data import Binary
 from torchrl.envs.transforms import Transform
 from torchrl.modules import EGreedyModule, QValueModule
 
+from cr_torchrl.checkpoint import POLICY_KIND, atomic_torch_save, read_torch_file
 from cr_torchrl.grid.rules import N_ACTIONS
 
 GROUP = "agents"
@@ -198,20 +200,26 @@ def egreedy(action_spec, eps: float, masked: bool = False) -> EGreedyModule:
                          action_key=(GROUP, "action"), action_mask_key=MASK_KEY if masked else None)
 
 
-def save_policy_file(path, net: SharedCNN, model_cfg: dict, meta: dict) -> None:
-    """A small self-contained policy file: weights + the architecture, no training config needed."""
-    from cr_torchrl.checkpoint import atomic_torch_save
+def policy_record(net: SharedCNN, model_cfg: dict, meta: dict, state_dict: dict | None = None) -> dict:
+    """What a policy file holds: the architecture, the weights (``state_dict``, default the net's own) and
+    ``meta`` (scenario, env options, seed, frames); no training config is needed to use it."""
+    return {"kind": POLICY_KIND, "model": {**dict(model_cfg), "ppc": net.decode_cells}, "in_shape": list(net.in_shape),
+            "state_dict": state_dict if state_dict is not None else net.state_dict(), "meta": meta}
 
-    atomic_torch_save({"kind": "cr-policy/1", "model": {**dict(model_cfg), "ppc": net.decode_cells},
-                       "in_shape": list(net.in_shape),
-                       "state_dict": net.state_dict(), "meta": meta}, path)
+
+def save_policy_file(path, net: SharedCNN, model_cfg: dict, meta: dict, state_dict: dict | None = None) -> None:
+    """The small self-contained policy file (atomic)."""
+    atomic_torch_save(policy_record(net, model_cfg, meta, state_dict), path)
+
+
+def net_from_record(record: dict) -> SharedCNN:
+    """The Q-network of a policy record (a policy file, or one of a checkpoint's), in eval mode."""
+    net = build_qnet(record["model"], record["in_shape"])
+    net.load_state_dict(record["state_dict"])
+    net.eval()
+    return net
 
 
 def load_policy_file(path) -> tuple[SharedCNN, dict]:
-    data = torch.load(path, map_location="cpu", weights_only=False)
-    if data.get("kind") != "cr-policy/1":
-        raise ValueError(f"{path}: not a cr-policy/1 file (kind={data.get('kind')!r})")
-    net = build_qnet(data["model"], data["in_shape"])
-    net.load_state_dict(data["state_dict"])
-    net.eval()
-    return net, data
+    data = read_torch_file(path, (POLICY_KIND,), "give a policy.pt written by cr-train, or its run directory")
+    return net_from_record(data), data

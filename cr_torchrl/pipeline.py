@@ -5,17 +5,20 @@
     cr-pipeline strategy=file path=strategies.json
     cr-pipeline checkpoint=outputs/.../final_policy.pt   # skip training
     cr-pipeline scenario=parking_2v
+    cr-pipeline scenario=path/to/lot.yaml         # any scenario file
 
 Each stage runs the project's own command (cr-train, cr-rollout, cr-plan, cr-opt, cr-figures) as a child
 process in this Python, with its output streamed live and kept in ``<report>/logs/``. The report folder
 is the Hydra run directory: ``strategies.json``, ``trajectories.json``, every figure, the GIF and
 ``summary.md``. A failing stage keeps everything made before it, and the summary says which stage failed
-and why.
+and why. The strategies pass the replay check (``cr-plan --check``) under the physical rules by default:
+no handover, car bodies 0.3 m apart and 0.05 m clear of the obstacles (``check=[]`` for the plain rules).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -34,17 +37,20 @@ from cr_opt.atomic import atomic_write_text
 
 @dataclass
 class PipelineConfig:
-    scenario: Any = MISSING  # the composed scenario group (conf/scenario/<name>.yaml)
+    scenario: str = "parking_4v"  # a name under conf/scenario/ or a path to a scenario YAML file
     strategy: str = "dqn"  # dqn | planner | file
     path: str | None = None  # the strategies file, for strategy=file
     checkpoint: str | None = None  # a trained policy (or run dir): skip training
     train: list[str] = field(default_factory=list)  # extra cr-train overrides, e.g. ["collector.total_frames=1e5"]
     plan: list[str] = field(default_factory=lambda: ["--budget", "60"])  # extra cr-plan arguments
+    # cr-plan --check options: the physical rules by default
+    check: list[str] = field(default_factory=lambda: ["--no-handover", "--body-clearance", "0.3",
+                                                      "--obstacle-clearance", "0.05"])
     opt: list[str] = field(default_factory=list)  # extra cr-opt solve arguments
     figures: bool = True
     seed: int = 0
     out: str = MISSING  # filled from the Hydra run directory
-    scenario_name: str = "parking_4v"  # filled from the scenario group choice
+    scenario_name: str = "parking_4v"  # filled from the loaded scenario
 
 
 cs = ConfigStore.instance()
@@ -111,16 +117,16 @@ def make_strategies(cfg: PipelineConfig, rep: Report) -> Path:
         shutil.copyfile(src, out)
         rep.stages.append({"stage": "strategies", "command": f"copy {src}", "exit": 0, "seconds": 0.0})
     elif cfg.strategy == "planner":
-        rep.run("plan", ["cr_torchrl.planner.cli", "--scenario", cfg.scenario_name, "-o", str(out),
+        rep.run("plan", ["cr_torchrl.planner.cli", "--scenario", cfg.scenario, "-o", str(out),
                          "--png", str(rep.out / "fig7_steps.png"), *cfg.plan])
     else:
         policy = cfg.checkpoint and Path(hydra.utils.to_absolute_path(cfg.checkpoint))
         if not policy:
             train_dir = rep.out / "train"
-            rep.run("train", ["cr_torchrl.train", f"scenario={cfg.scenario_name}", f"seed={cfg.seed}",
-                              f"hydra.run.dir={train_dir}", *cfg.train])
+            rep.run("train", ["cr_torchrl.train", f"scenario={hydra_quote(cfg.scenario)}", f"seed={cfg.seed}",
+                              f"hydra.run.dir={hydra_quote(str(train_dir))}", *cfg.train])
             policy = find_policy(train_dir)
-        rep.run("rollout", ["cr_torchrl.rollout", str(policy), "--scenario", cfg.scenario_name, "-o", str(out),
+        rep.run("rollout", ["cr_torchrl.rollout", str(policy), "--scenario", cfg.scenario, "-o", str(out),
                             "--png", str(rep.out / "fig7_steps.png")])
     return out
 
@@ -168,9 +174,23 @@ def write_summary(cfg: PipelineConfig, rep: Report, wall: float) -> Path:
     return atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
 
 
+def hydra_quote(value: str) -> str:
+    """A Hydra override value that stays one value (quoted where it holds spaces, commas, '=' ...)."""
+    if re.fullmatch(r"[A-Za-z0-9_./:+-]+", value):
+        return value
+    return "'" + value.replace("'", "\\'") + "'"
+
+
 def run_pipeline(cfg: PipelineConfig) -> int:
+    from cr_opt.scenario import ScenarioError, load_scenario
+
     if cfg.strategy not in STRATEGIES:
         print(f"cr-pipeline: error: strategy={cfg.strategy!r}; use one of {STRATEGIES}", file=sys.stderr)
+        return 2
+    try:  # the scenario first: a bad file is one line naming it, before any stage runs
+        cfg.scenario_name = load_scenario(cfg.scenario).name
+    except (ScenarioError, FileNotFoundError) as e:
+        print(f"cr-pipeline: error: {e}", file=sys.stderr)
         return 2
     rep = Report(out=Path(cfg.out))
     rep.out.mkdir(parents=True, exist_ok=True)
@@ -178,7 +198,7 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     print(f"cr-pipeline: scenario {cfg.scenario_name}, strategy {cfg.strategy}; report in {rep.out}", flush=True)
     try:
         strategies = make_strategies(cfg, rep)
-        rep.run("check", ["cr_torchrl.planner.cli", "--check", str(strategies)])
+        rep.run("check", ["cr_torchrl.planner.cli", "--check", str(strategies), *cfg.check])
         # the report folder holds the strategies and logs too: cr-opt writes its files beside them
         rep.run("opt", ["cr_opt", "solve", str(strategies), "-o", str(rep.out), "--overwrite", *cfg.opt])
     except StageFailed as e:
@@ -188,7 +208,7 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     if cfg.figures:
         for fig in ("scenario", "grid", "observations"):
             try:
-                rep.run(f"fig-{fig}", ["cr_torchrl.figures", fig, "--scenario", cfg.scenario_name, "-o", str(rep.out)])
+                rep.run(f"fig-{fig}", ["cr_torchrl.figures", fig, "--scenario", cfg.scenario, "-o", str(rep.out)])
             except StageFailed as e:
                 print(f"cr-pipeline: warning: {e}", file=sys.stderr)
         if (rep.out / "train").exists():
@@ -205,16 +225,18 @@ def run_pipeline(cfg: PipelineConfig) -> int:
     return 0
 
 
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # absolute: cr-pipeline runs from any directory
+# absolute: cr-pipeline runs from any directory; conf/pipeline, not conf/, so that scenario= is a plain value
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf" / "pipeline")
 _exit_code = 0  # hydra.main drops the task's return value: keep the exit code here
 
 
-@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="pipeline")
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def _app(cfg) -> None:
     global _exit_code
     hc = HydraConfig.get()
     cfg.out = hc.runtime.output_dir
-    cfg.scenario_name = hc.runtime.choices["scenario"]
+    if Path(str(cfg.scenario)).suffix in (".yaml", ".yml"):
+        cfg.scenario = hydra.utils.to_absolute_path(str(cfg.scenario))
     _exit_code = run_pipeline(PipelineConfig(**OmegaConf.to_container(cfg, resolve=True)))
 
 

@@ -2,11 +2,15 @@
 
 ``cr-rollout CHECKPOINT_OR_RUN_DIR [--scenario NAME_OR_YAML] [-o strategies.json] [--png strip.png]``
 
-The greedy policy (argmax Q, no exploration; ties broken by the lowest action index) drives every car
-through the same grid core as the training envs, one step at a time, until every car has arrived, the
-step limit is reached, or the joint configuration repeats (a deterministic policy in a deterministic world
-then loops for ever). The file is always written; if some car did not arrive it says ``complete: false``
-and the command exits with status 2.
+The greedy policy is the training's own policy module (:func:`cr_torchrl.models.q_policy`: argmax Q, ties
+to the lowest action index, over the legal moves when the policy was trained with them), acting in one
+copy of the batched TorchRL env with the same transforms as training. It drives every car until every car
+has arrived, the step limit is reached, or the joint configuration repeats (a deterministic policy in a
+deterministic world then loops for ever). The file is always written; if some car did not arrive it says
+``complete: false`` and the command exits with status 2.
+
+A run directory's ``policy.pt`` is the best evaluated policy of the run; where it is unreadable,
+``cr-rollout`` says so and takes the best policy saved in ``checkpoints/last.pt``.
 """
 
 from __future__ import annotations
@@ -18,11 +22,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from cr_opt.scenario import Pose2, Scenario, load_scenario
-from cr_torchrl.envs.options import EnvOptions, build_core
+from cr_opt.scenario import Pose2, Scenario, ScenarioError, load_scenario
+from cr_torchrl.checkpoint import (
+    CHECKPOINT_KIND,
+    OLD_CHECKPOINT_KINDS,
+    POLICY_KIND,
+    CheckpointError,
+    checkpoint_path,
+    read_torch_file,
+)
+from cr_torchrl.envs.options import EnvOptions
+
+GROUP = "agents"
 
 
 @dataclass
@@ -34,7 +47,6 @@ class RolloutResult:
     steps: int
     looped: bool = False
     rewards: dict[int, float] = field(default_factory=dict)
-    frames: list[np.ndarray] = field(default_factory=list)  # overview images per step (if asked)
 
     @property
     def complete(self) -> bool:
@@ -49,69 +61,85 @@ class RolloutResult:
     def makespan(self) -> int:
         return max(len(s) - 1 for s in self.states.values())
 
+    @property
+    def makespan_arrived(self) -> int | None:
+        """The step at which the last of the cars that arrived did so (None if none did)."""
+        done = [len(self.states[v]) - 1 for v, a in self.arrived.items() if a]
+        return max(done) if done else None
+
+
+def make_eval_env(scenario: str | Scenario | dict, options: EnvOptions, legal: bool):
+    """One copy of the batched env, with the legal-move mask of training when ``legal``."""
+    from cr_torchrl.envs.batched import BatchedParkingEnv
+
+    env = BatchedParkingEnv(scenario, num_envs=1, options=options)
+    if legal:
+        from torchrl.envs import TransformedEnv
+
+        from cr_torchrl.models import LegalActions
+
+        env = TransformedEnv(env, LegalActions(env.core))
+    return env
+
+
+def greedy_policy(net: torch.nn.Module, env, legal: bool):
+    """The training's greedy policy module over ``net`` for ``env``'s action spec."""
+    from cr_torchrl.models import q_policy
+
+    return q_policy(net, env.full_action_spec_unbatched, masked=legal)
+
 
 @torch.no_grad()
-def greedy_rollout(net: torch.nn.Module, scenario: str | Scenario | dict, options: EnvOptions,
-                   frames: bool = False, legal: bool = False) -> RolloutResult:
-    """Run the greedy policy of ``net`` ([..., 3, H, W] uint8 -> [..., 7]) on one copy of the scenario.
-
-    ``legal``: argmax only over the moves a wall does not refuse (as the policy was trained)."""
-    from cr_torchrl.models import legal_actions
-
-    core, renderer = build_core(scenario, options)
-    sc = core.scenario
+def greedy_rollout(policy, env) -> RolloutResult:
+    """Run ``policy`` (a TensorDict module writing ``("agents", "action")``) in ``env`` (one copy, from
+    :func:`make_eval_env`) from the start until every car arrives, the step limit, or a repeated state."""
+    base = getattr(env, "base_env", env)
+    sc = base.scenario
     ids = [v.id for v in sc.vehicles]
-    state = core.reset(1)
-    states = {vid: [Pose2(tuple(map(int, state.front[0, i])), tuple(map(int, state.back[0, i])))]
-              for i, vid in enumerate(ids)}
+    td = env.reset()
+    st = base.gstate
+
+    def pose(i: int) -> Pose2:
+        return Pose2(tuple(map(int, st.front[0, i])), tuple(map(int, st.back[0, i])))
+
+    states = {vid: [pose(i)] for i, vid in enumerate(ids)}
     rewards = {vid: 0.0 for vid in ids}
-    imgs = [renderer.overview(state)] if frames else []
-    seen = set()
+    seen: set[bytes] = set()
     collisions, steps, looped = 0, 0, False
-    was_training = net.training
-    net.eval()
+    modules = [m for m in policy.modules() if isinstance(m, torch.nn.Module)]
+    was_training = [m.training for m in modules]
+    policy.eval()
     try:
-        while not state.done.all() and steps < core.max_steps:
-            key = (state.front.tobytes(), state.back.tobytes(), state.done.tobytes())
+        while not st.done.all() and steps < base.core.max_steps:
+            key = st.front.tobytes() + st.back.tobytes() + st.done.tobytes()
             if key in seen:
                 looped = True
                 break
             seen.add(key)
-            obs = torch.from_numpy(renderer.render(state))  # [1, n, 3, H, W]
-            q = net(obs)
-            if legal:
-                q = q.masked_fill(~torch.from_numpy(legal_actions(core, state.front, state.back)), -torch.inf)
-            action = q.argmax(-1).numpy()
-            res = core.step(state, action)
-            collisions += int((res.collided & res.active).sum())
-            state = res.state
+            active = ~st.done[0]
+            td = env.step(policy(td)).get("next")
+            st = base.gstate
             steps += 1
+            coll = td.get((GROUP, "info", "collision")).reshape(-1).numpy() > 0
+            rew = td.get((GROUP, "reward")).reshape(-1).numpy()
+            collisions += int((coll & active).sum())
             for i, vid in enumerate(ids):
-                if res.active[0, i]:
-                    states[vid].append(Pose2(tuple(map(int, state.front[0, i])), tuple(map(int, state.back[0, i]))))
-                    rewards[vid] += float(res.reward[0, i])
-            if frames:
-                imgs.append(renderer.overview(state))
+                if active[i]:
+                    states[vid].append(pose(i))
+                    rewards[vid] += float(rew[i])
     finally:
-        net.train(was_training)
-    arrived = {vid: bool(state.done[0, i]) for i, vid in enumerate(ids)}
+        for m, t in zip(modules, was_training):
+            m.train(t)
+    arrived = {vid: bool(st.done[0, i]) for i, vid in enumerate(ids)}
     return RolloutResult(scenario=sc, states=states, arrived=arrived, collisions=collisions, steps=steps,
-                         looped=looped, rewards=rewards, frames=imgs)
+                         looped=looped, rewards=rewards)
 
 
-def strip_image(frames: list[np.ndarray], max_frames: int = 40) -> np.ndarray:
-    """The overview images of a rollout side by side ([H, sum W, 3] uint8), a gap between steps."""
-    frames = frames[:max_frames]
-    if not frames:
-        return np.zeros((1, 1, 3), dtype=np.uint8)
-    h = frames[0].shape[0]
-    k = max(1, -(-70 // h))  # enlarge compact frames to at least 70 px
-    big = [f.repeat(k, 0).repeat(k, 1) for f in frames]
-    gap = np.full((big[0].shape[0], 4, 3), 255, dtype=np.uint8)
-    parts = []
-    for b in big:
-        parts += [b, gap]
-    return np.concatenate(parts[:-1], axis=1)
+def rollout_net(net: torch.nn.Module, scenario: str | Scenario | dict, options: EnvOptions,
+                legal: bool) -> RolloutResult:
+    """The greedy rollout of a bare Q-network (the env and policy module built here)."""
+    env = make_eval_env(scenario, options, legal)
+    return greedy_rollout(greedy_policy(net, env, legal), env)
 
 
 def git_commit() -> str | None:
@@ -130,54 +158,69 @@ def to_strategies(res: RolloutResult, source: dict[str, Any]):
                       collisions=res.collisions, extra={"steps": res.steps, "looped": res.looped})
 
 
-def _save_strip(strategies, res: RolloutResult, path: Path) -> Path | None:
-    """The PNG strip: the project's viz.save_strip when it exists, else the overview frames side by side."""
-    try:
-        from cr_torchrl.viz import save_strip  # another engineer's module; optional until it lands
-
-        save_strip(strategies, path)
-        return path
-    except ImportError:
-        pass
-    except Exception as e:  # noqa: BLE001 - a figure must not lose the strategies
-        print(f"cr-rollout: viz.save_strip failed ({e}); writing the plain strip instead", file=sys.stderr)
-    try:
-        from PIL import Image
-
-        Image.fromarray(strip_image(res.frames)).save(path)
-        return path
-    except Exception as e:  # noqa: BLE001
-        print(f"cr-rollout: could not write the PNG strip: {e}", file=sys.stderr)
-        return None
+# ------------------------------------------------------------------------------------------------------
+# loading a policy
+# ------------------------------------------------------------------------------------------------------
+RUN_FIX = "give a cr-train run directory, its policy.pt, or its checkpoints/last.pt"
 
 
-def resolve_policy(path: str | Path) -> Path:
-    """A policy file, a checkpoint, or a run directory (its policy file, else its last checkpoint)."""
+def _record_of_checkpoint(data: dict) -> dict:
+    """The best evaluated policy a checkpoint holds (the current one when there is no best yet)."""
+    if data["kind"] == CHECKPOINT_KIND:
+        return data.get("best_policy") or data["policy"]
+    return data["policy"]  # an older checkpoint: its current policy
+
+
+def load_for_rollout(path: str | Path, warn=None) -> tuple[torch.nn.Module, dict, Path]:
+    """(net, meta, file) from a policy file, a checkpoint, or a run directory. A run directory's
+    ``policy.pt`` comes first; where it is missing or unreadable, its ``checkpoints/last.pt`` (``warn``
+    is told why). Every failure is a :class:`CheckpointError` naming the file and the fix."""
+    from cr_torchrl.models import net_from_record
+
+    kinds = (POLICY_KIND, CHECKPOINT_KIND, *OLD_CHECKPOINT_KINDS)
     p = Path(path)
-    if p.is_dir():
-        for cand in (p / "policy.pt", p / "checkpoints" / "last.pt"):
-            if cand.exists():
-                return cand
-        raise FileNotFoundError(f"{p}: no policy.pt or checkpoints/last.pt in this run directory")
     if not p.exists():
-        raise FileNotFoundError(f"{p} does not exist")
-    return p
+        raise CheckpointError(str(p), "<path>", "no such file or directory", RUN_FIX)
+    if p.is_dir():
+        pol, last = p / "policy.pt", checkpoint_path(p)
+        if not pol.exists() and not last.exists():
+            raise CheckpointError(str(p), "<path>", "no policy.pt or checkpoints/last.pt in this directory", RUN_FIX)
+        data, used = None, pol
+        if pol.exists():
+            try:
+                data = read_torch_file(pol, kinds, RUN_FIX)
+            except CheckpointError as e:
+                if not last.exists():
+                    raise
+                if warn is not None:
+                    warn(f"{e.source}: {e.problem}; using the best policy saved in {last} instead")
+        if data is None:
+            data, used = read_torch_file(last, kinds, RUN_FIX), last
+    else:
+        data, used = read_torch_file(p, kinds, RUN_FIX), p
+    record = data if data["kind"] == POLICY_KIND else _record_of_checkpoint(data)
+    try:
+        net = net_from_record(record)
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        raise CheckpointError(str(used), "state_dict", f"does not fit its model ({type(e).__name__})", RUN_FIX) from e
+    return net, record["meta"], used
 
 
-def load_for_rollout(path: str | Path):
-    """(net, meta) from a policy file or a training checkpoint. meta holds scenario, env options, seed."""
-    from cr_torchrl.models import build_qnet, load_policy_file
+def options_of(meta: dict, max_steps: int | None = None) -> EnvOptions:
+    """The evaluation env options a policy was trained with."""
+    from cr_torchrl.config import RULE_KEYS
+    from cr_torchrl.grid.rules import Rewards
 
-    p = resolve_policy(path)
-    data = torch.load(p, map_location="cpu", weights_only=False)
-    if data.get("kind") == "cr-policy/1":
-        net, data = load_policy_file(p)
-        return net, data["meta"], p
-    if data.get("kind") == "cr-checkpoint/1":
-        net = build_qnet(data["policy"]["model"], data["policy"]["in_shape"])
-        net.load_state_dict(data["policy"]["state_dict"])
-        return net, data["policy"]["meta"], p
-    raise ValueError(f"{p}: neither a cr-policy/1 file nor a cr-checkpoint/1 checkpoint")
+    opts = meta["env_options"]
+    extra = {k: opts[k] for k in RULE_KEYS if k in opts}  # a policy from before the rules option: plain
+    return EnvOptions(rewards=Rewards(**opts["rewards"]), max_steps=int(max_steps or opts["max_steps"]),
+                      arrival=tuple(opts["arrival"]) if isinstance(opts["arrival"], list) else opts["arrival"],
+                      pixels_per_cell=int(opts["pixels_per_cell"]), channels_first=True, **extra)
+
+
+def _error(msg: str) -> int:
+    print(f"cr-rollout: error: {msg}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,26 +235,37 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from cr_opt.strategies import write_strategies
-    from cr_torchrl.grid.rules import Rewards
+    from cr_torchrl.viz import save_strip
 
     torch.manual_seed(args.seed)
-    net, meta, path = load_for_rollout(args.policy)
-    scenario = load_scenario(args.scenario) if args.scenario else load_scenario(meta["scenario"])
-    opts = meta["env_options"]
-    options = EnvOptions(rewards=Rewards(**opts["rewards"]), max_steps=int(args.max_steps or opts["max_steps"]),
-                         arrival=tuple(opts["arrival"]) if isinstance(opts["arrival"], list) else opts["arrival"],
-                         pixels_per_cell=int(opts["pixels_per_cell"]), channels_first=True)
+    try:
+        net, meta, path = load_for_rollout(args.policy, warn=lambda m: print(f"cr-rollout: warning: {m}",
+                                                                             file=sys.stderr))
+        scenario = load_scenario(args.scenario) if args.scenario else load_scenario(meta["scenario"])
+    except (CheckpointError, ScenarioError, FileNotFoundError) as e:
+        return _error(str(e))
+    if args.max_steps is not None and args.max_steps < 1:
+        return _error(f"--max-steps: must be at least 1, got {args.max_steps}")
+    options = options_of(meta, args.max_steps)
     if scenario.n_vehicles != len(meta["scenario"]["vehicles"]):
         print(f"cr-rollout: note: the policy was trained with {len(meta['scenario']['vehicles'])} cars, "
               f"scenario {scenario.name} has {scenario.n_vehicles}", file=sys.stderr)
-    res = greedy_rollout(net, scenario, options, frames=True, legal=bool(meta.get("legal_actions", False)))
+    try:
+        res = rollout_net(net, scenario, options, legal=bool(meta.get("legal_actions", False)))
+    except (RuntimeError, ValueError) as e:  # e.g. a scenario whose observations do not fit the network
+        return _error(f"{path}: cannot drive scenario {scenario.name} with this policy ({type(e).__name__}: "
+                      f"{str(e).splitlines()[0] if str(e) else ''})")
     source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": args.seed, "commit": git_commit(),
               "train_seed": meta.get("seed"), "makespan": res.makespan, "steps": res.steps,
-              "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps")}
+              "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps"),
+              "rules": options_rules(options)}
     strategies = to_strategies(res, source)
     out = write_strategies(args.output, strategies)
     png = Path(args.png) if args.png else Path(out).with_suffix(".png")
-    _save_strip(strategies, res, png)
+    try:
+        save_strip(strategies, png)
+    except Exception as e:  # noqa: BLE001 - a figure must not lose the strategies
+        print(f"cr-rollout: could not write the PNG strip {png}: {e}", file=sys.stderr)
     n_arr = sum(res.arrived.values())
     if res.complete:
         print(f"cr-rollout: {scenario.name}: all {scenario.n_vehicles} cars arrived in {res.makespan} steps, "
@@ -221,6 +275,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"cr-rollout: {scenario.name}: INCOMPLETE: {n_arr}/{scenario.n_vehicles} cars arrived ({why}), "
           f"{res.collisions} collisions; wrote {out} with complete: false", file=sys.stderr)
     return 2
+
+
+def options_rules(options: EnvOptions) -> dict[str, Any]:
+    """The grid rules the options select, every check (cr-plan --check can replay them)."""
+    return options.grid_rules().to_dict()
 
 
 if __name__ == "__main__":

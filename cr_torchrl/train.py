@@ -4,32 +4,38 @@ One readable loop, in the style of TorchRL's ``sota-implementations/multiagent/i
 
     collector (epsilon-greedy policy, batched or PettingZoo env)
       -> n-step returns per car (stopping at the car's own done; truncation bootstraps)
-      -> replay buffer of car transitions (finished cars are masked out)
+      -> TorchRL replay buffer of car transitions (prioritized by default; finished cars masked out)
       -> DQNLoss (double DQN, TD0 over n steps via steps_to_next_obs) + target-network updater
-      -> periodic greedy evaluation on one copy (early stop when every car arrives with no collision)
-      -> TensorBoard scalars, a rollout image per evaluation, hparams; atomic checkpoints; policy file.
+      -> periodic greedy evaluation on one copy; policy.pt is the best evaluated policy (success, then
+         makespan, then collisions); ``train.stop`` decides when to stop (first_solve | best | budget)
+      -> TensorBoard scalars, the Fig. 7 strip of each evaluation, hparams; atomic checkpoints.
 
 Examples::
 
     cr-train                                   # default preset: parking_4v, learns fast on CPU
     cr-train scenario=parking_2v env=pettingzoo
+    cr-train scenario=path/to/lot.yaml         # any scenario file
     cr-train preset=paper
     cr-train -m reward.collision=-1000,-100 reward.stop=-10,-1 hydra/launcher=joblib
     cr-train resume=outputs/2026-01-01/12-00-00   # continue a run where it stopped
 
 Every output goes under the Hydra run directory (``hydra.run.dir``; Hydra 1.3 does not chdir): ``tb/``
-(TensorBoard: scalars, a greedy-rollout image per evaluation, hparams), ``checkpoints/last.pt`` (atomic),
-``policy.pt`` (the small policy file ``cr-rollout`` reads), ``train_config.yaml`` and ``result.json``.
+(TensorBoard), ``checkpoints/last.pt`` (every ``train.checkpoint_minutes`` and at the end),
+``policy.pt`` (the best evaluated policy, the small file ``cr-rollout`` reads), ``train_config.yaml`` and
+``result.json``. Ctrl-C or SIGTERM finishes the current batch, writes all of them (``stopped:
+interrupted``) and exits with one line (status 130 / 143); a second Ctrl-C aborts at once.
 ``resume=<run dir>`` continues in that run directory with its saved config; value overrides given with it
 (e.g. a larger ``collector.total_frames``) are applied on top.
 """
 
 from __future__ import annotations
 
-import json
+import copy
 import math
+import signal
 import sys
 import time
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +44,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from cr_torchrl.config import env_options, flatten, register_configs, scenario_of
+from cr_opt.atomic import atomic_write_json
+from cr_torchrl.config import ConfigError, env_options, flatten, register_configs, rule_options, validate
 
 GROUP = "agents"
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf" / "train")  # not conf/: its scenario/ would be a group
+PRIORITY_EPS = 1e-3  # priorities are (|TD error| + eps) ** alpha
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -53,15 +61,13 @@ def make_env(cfg: DictConfig, scenario, options):
     backend, n = cfg.env.backend, int(cfg.env.num_envs)
     if backend == "batched":
         return BatchedParkingEnv(scenario, num_envs=n, options=options)
-    if backend == "pettingzoo":
-        from cr_torchrl.envs.wrap import make_pettingzoo_env
+    from cr_torchrl.envs.wrap import make_pettingzoo_env
 
-        if cfg.env.parallel and n > 1:
-            from torchrl.envs import ParallelEnv
+    if cfg.env.parallel and n > 1:
+        from torchrl.envs import ParallelEnv
 
-            return ParallelEnv(n, _PZFactory(scenario, options))
-        return make_pettingzoo_env(scenario, num_copies=n, options=options)
-    raise ValueError(f"env.backend: unknown backend {backend!r}; use batched or pettingzoo")
+        return ParallelEnv(n, _PZFactory(scenario, options))
+    return make_pettingzoo_env(scenario, num_copies=n, options=options)
 
 
 class _PZFactory:
@@ -75,6 +81,30 @@ class _PZFactory:
         from cr_torchrl.envs.wrap import wrap
 
         return wrap(ParkingEnv(self.scenario, options=self.options))
+
+
+def make_replay_buffer(cfg: DictConfig, run_dir: Path, seed: int):
+    """TorchRL's replay buffer of car transitions: ``TensorDictPrioritizedReplayBuffer`` (its
+    ``PrioritizedSampler`` sum tree) when ``buffer.prioritized``, else uniform. Sampling draws from its own
+    seeded generator, which its ``state_dict`` saves."""
+    from torchrl.data import (
+        LazyMemmapStorage,
+        LazyTensorStorage,
+        TensorDictPrioritizedReplayBuffer,
+        TensorDictReplayBuffer,
+    )
+    from torchrl.data.replay_buffers import RandomSampler
+
+    size = int(cfg.buffer.size)
+    storage = (LazyMemmapStorage(size, scratch_dir=str(run_dir / "buffer")) if cfg.buffer.storage == "memmap"
+               else LazyTensorStorage(size))
+    gen = torch.Generator().manual_seed(seed)
+    if cfg.buffer.prioritized:
+        return TensorDictPrioritizedReplayBuffer(alpha=float(cfg.buffer.alpha), beta=float(cfg.buffer.beta),
+                                                 eps=PRIORITY_EPS, storage=storage, priority_key="priority",
+                                                 batch_size=int(cfg.buffer.batch_size), generator=gen)
+    return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=int(cfg.buffer.batch_size),
+                                  generator=gen)
 
 
 def linear(start: float, end: float, frac: float) -> float:
@@ -133,46 +163,6 @@ def nstep_car_transitions(data: TensorDict, n_steps: int, gamma: float) -> Tenso
     return out
 
 
-class Priorities:
-    """Proportional prioritized replay over the replay buffer's storage slots (Schaul et al. 2016).
-
-    TorchRL's ``PrioritizedSampler`` needs its compiled sum-tree extension, which this torch build lacks;
-    at these buffer sizes ``torch.multinomial`` over the priorities costs well under a millisecond.
-    New transitions get the highest priority seen; the loss reads the importance weights from
-    ``priority_weight`` and writes ``td_error``, which becomes the new priority.
-    """
-
-    def __init__(self, size: int, alpha: float, beta: float, eps: float = 1e-3):
-        self.p = torch.zeros(size)
-        self.alpha, self.beta, self.eps, self.max_p = alpha, beta, eps, 1.0
-
-    def add(self, index: torch.Tensor) -> None:
-        self.p[index] = self.max_p
-
-    def sample(self, rb, batch_size: int) -> TensorDict:
-        n = len(rb)
-        w = self.p[:n]
-        idx = torch.multinomial(w, batch_size, replacement=True)
-        data = rb.storage[idx]
-        prob = w[idx] / w.sum()
-        weight = (n * prob).pow(-self.beta)
-        data.set("priority_weight", weight / weight.max())
-        data.set("index", idx)
-        return data
-
-    def update(self, index: torch.Tensor, td_error: torch.Tensor) -> None:
-        pr = (td_error.detach().reshape(-1).sqrt() + self.eps).pow(self.alpha)  # td_error holds the squared error
-        self.p[index] = pr
-        self.max_p = max(self.max_p, float(pr.max()))
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"p": self.p.clone(), "max_p": self.max_p}
-
-    def load_state_dict(self, sd: dict[str, Any]) -> None:
-        self.p.copy_(sd["p"])
-        self.max_p = sd["max_p"]
-
-
 class EpisodeStats:
     """Running per-env episode accumulators over collected batches (copies end episodes at different times)."""
 
@@ -209,24 +199,118 @@ class EpisodeStats:
         return eps
 
     def state_dict(self) -> dict[str, Any]:
-        return {"ret": self.ret, "coll": self.coll, "arrived": self.arrived, "len": self.len}
+        return {"ret": self.ret.copy(), "coll": self.coll.copy(), "arrived": self.arrived.copy(),
+                "len": self.len.copy()}
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
-        if sd["ret"].shape == self.ret.shape:
+        if sd["ret"].shape == self.ret.shape:  # the same number of copies (num_envs may change on resume)
             self.ret, self.coll, self.arrived, self.len = sd["ret"], sd["coll"], sd["arrived"], sd["len"]
+
+
+class TargetUpdater:
+    """TorchRL's HardUpdate / SoftUpdate with a ``state_dict`` (HardUpdate counts updates since its copy)."""
+
+    def __init__(self, loss, cfg: DictConfig):
+        from torchrl.objectives import HardUpdate, SoftUpdate
+
+        self.inner = (HardUpdate(loss, value_network_update_interval=int(cfg.loss.hard_update_interval))
+                      if cfg.loss.target_update == "hard" else SoftUpdate(loss, tau=float(cfg.loss.tau)))
+
+    def step(self) -> None:
+        self.inner.step()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"counter": int(getattr(self.inner, "counter", 0))}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        if hasattr(self.inner, "counter"):
+            self.inner.counter = int(sd["counter"])
+
+
+@dataclass
+class TrainState:
+    """Everything ``resume=`` needs, saved and restored in one place (:meth:`state_dict` /
+    :meth:`load_state_dict`): plain counters and records as they are, and each stateful object through its
+    own ``state_dict`` (the network, the loss with its target network, the optimiser, TorchRL's replay
+    buffer: storage, sampler, writer and generator; the target updater and the episode accumulators)."""
+
+    frames: int = 0
+    agent_steps: int = 0
+    updates: int = 0
+    batches: int = 0
+    evals: int = 0
+    update_credit: float = 0.0
+    elapsed_s: float = 0.0  # training wall-clock before this process
+    history: list[dict[str, Any]] = field(default_factory=list)  # every evaluation
+    best: dict[str, Any] | None = None  # the best evaluation so far
+    first_solve: dict[str, Any] | None = None  # the first evaluation that solved
+    best_weights: dict[str, Any] | None = None  # the Q-network's state_dict at the best evaluation
+    net: Any = None
+    loss: Any = None
+    optim: Any = None
+    buffer: Any = None
+    updater: Any = None
+    stats: Any = None
+
+    def state_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.state_dict() if hasattr(v, "state_dict") else copy.deepcopy(v)
+        out["torch_rng"] = torch.get_rng_state()
+        return out
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if hasattr(v, "load_state_dict"):
+                v.load_state_dict(sd[f.name])
+            else:
+                setattr(self, f.name, sd[f.name])
+        torch.set_rng_state(sd["torch_rng"])
+
+
+def eval_env_rules(env) -> dict[str, Any]:
+    """The rules the evaluation env's core applies (every check, as in cr-plan --check's options)."""
+    return getattr(env, "base_env", env).core.rules.to_dict()
+
+
+def eval_rank(ev: dict[str, Any]) -> tuple:
+    """Order of evaluations: a success beats any failure; among successes the shorter makespan, then fewer
+    collisions; among failures more cars home, then fewer collisions, then the arrived cars' makespan."""
+    if ev["success"]:
+        return (1, -ev["makespan"], -ev["collisions"])
+    return (0, ev["arrived"], -ev["collisions"], -(ev["makespan_arrived"] or 0))
+
+
+def makespan_lower_bound(scenario, options) -> int | None:
+    """The longest single-car shortest path to arrival (BFS in the grid core, each car alone): no joint
+    plan is shorter. None if some car cannot arrive even alone."""
+    from cr_torchrl.envs.options import build_core
+    from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, pose_table
+
+    core, _ = build_core(scenario, options)
+    table = pose_table(core)
+    worst = 0
+    for i, v in enumerate(core.scenario.vehicles):
+        d = int(car_moves(core, table, i).dist[table.index_of(v.start)])
+        if d >= UNREACHABLE:
+            return None
+        worst = max(worst, d)
+    return worst
 
 
 class Progress:
     """tqdm bar on a terminal, plain live lines otherwise."""
 
-    def __init__(self, mode: str, total: int):
+    def __init__(self, mode: str, total: int, initial: int = 0):
         if mode == "auto":
             mode = "bar" if sys.stderr.isatty() else "lines"
         self.mode, self.bar, self.last_line = mode, None, 0.0
         if mode == "bar":
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="fr", unit_scale=True, dynamic_ncols=True)
+            self.bar = tqdm(total=total, initial=initial, unit="fr", unit_scale=True, dynamic_ncols=True)
 
     def update(self, frames: int, total_frames: int, info: dict[str, Any], force: bool = False) -> None:
         text = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
@@ -243,29 +327,66 @@ class Progress:
             self.bar.close()
 
 
+class StopSignals:
+    """SIGINT / SIGTERM ask the loop to stop after the current batch (it then saves everything); a second
+    one raises KeyboardInterrupt at once. Installed only in the main thread (Python's rule)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+        print(f"\n[cr-train] {signal.Signals(signum).name}: stopping after this batch and saving (again to abort)",
+              file=sys.stderr, flush=True)
+
+    def __enter__(self) -> StopSignals:
+        try:
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handler)
+        except ValueError:  # not the main thread: leave the process's handlers alone
+            self._previous = {}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+
+    @property
+    def name(self) -> str | None:
+        return signal.Signals(self.received).name if self.received is not None else None
+
+
 # ------------------------------------------------------------------------------------------------------
 # the training run
 # ------------------------------------------------------------------------------------------------------
-def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None) -> dict[str, Any]:
-    """Train under ``cfg`` writing into ``run_dir``; returns the result summary (also result.json)."""
+def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None, scenario=None) -> dict[str, Any]:
+    """Train under ``cfg`` writing into ``run_dir``; returns the result summary (also result.json).
+
+    ``scenario``: the scenario model (default: ``cfg.scenario`` loaded; a resumed run passes the one its
+    checkpoint holds). Bad config values raise :class:`ConfigError` before anything is built."""
     from tensordict.nn import TensorDictSequential
     from torchrl.collectors import Collector
-    from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-    from torchrl.data.replay_buffers import RandomSampler
-    from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate, ValueEstimators
+    from torchrl.objectives import DQNLoss, ValueEstimators
 
+    from cr_opt.scenario import load_scenario
     from cr_torchrl.checkpoint import CHECKPOINT_KIND, atomic_torch_save, checkpoint_path
-    from cr_torchrl.models import build_qnet, egreedy, q_policy, save_policy_file
-    from cr_torchrl.rollout import greedy_rollout, strip_image
+    from cr_torchrl.models import build_qnet, egreedy, policy_record, q_policy, save_policy_file
+    from cr_torchrl.rollout import greedy_rollout, make_eval_env, to_strategies
 
+    validate(cfg)
+    scenario = load_scenario(scenario if scenario is not None else str(cfg.scenario))
     t_start = time.time()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.num_threads))
     seed = int(cfg.seed)
-    torch.manual_seed(seed)  # the only RNG: exploration, replay sampling, init (the grid world is deterministic)
+    torch.manual_seed(seed)  # exploration and init; replay sampling has its own generator (the world is deterministic)
 
-    scenario = scenario_of(cfg)
     options, eval_options = env_options(cfg), env_options(cfg, eval=True)
     env = make_env(cfg, scenario, options)
     masked = bool(cfg.model.legal_actions)
@@ -280,6 +401,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     n_cars = scenario.n_vehicles
     action_spec = env.full_action_spec_unbatched
     obs_shape = tuple(env.observation_spec[GROUP, "observation"].shape[-3:])
+    eval_env = make_eval_env(scenario, eval_options, masked)
 
     net = build_qnet(cfg.model, obs_shape, ppc=int(cfg.env.pixels_per_cell))
     policy = q_policy(net, action_spec, masked=masked)
@@ -294,284 +416,376 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=float(cfg.loss.gamma))
     loss.value_estimator.set_keys(steps_to_next_obs=(GROUP, "steps_to_next_obs"))
     loss.loss_mask_key = (GROUP, "mask")
-    if cfg.loss.target_update == "hard":
-        updater = HardUpdate(loss, value_network_update_interval=int(cfg.loss.hard_update_interval))
-    elif cfg.loss.target_update == "soft":
-        updater = SoftUpdate(loss, tau=float(cfg.loss.tau))
-    else:
-        raise ValueError(f"loss.target_update: unknown {cfg.loss.target_update!r}; use hard or soft")
+    updater = TargetUpdater(loss, cfg)
     optim = torch.optim.Adam(loss.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
+    rb = make_replay_buffer(cfg, run_dir, seed)
+    prioritized = bool(cfg.buffer.prioritized)
 
-    size = int(cfg.buffer.size)
-    if cfg.buffer.storage == "memmap":
-        storage = LazyMemmapStorage(size, scratch_dir=str(run_dir / "buffer"))
-    elif cfg.buffer.storage == "tensor":
-        storage = LazyTensorStorage(size)
-    else:
-        raise ValueError(f"buffer.storage: unknown {cfg.buffer.storage!r}; use tensor or memmap")
-    rb = TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=int(cfg.buffer.batch_size))
-    per = Priorities(size, float(cfg.buffer.alpha), float(cfg.buffer.beta)) if cfg.buffer.prioritized else None
-
-    total_frames = int(cfg.collector.total_frames)
-    max_agent_steps = cfg.collector.max_agent_steps
-    frames, agent_steps, updates, n_batches, n_evals = 0, 0, 0, 0, 0
-    update_credit = 0.0
-    stats = EpisodeStats(int(cfg.env.num_envs), n_cars)
-    best: dict[str, Any] = {"success": False}
-    history: list[dict[str, Any]] = []
-    elapsed_before = 0.0
+    S = TrainState(net=net, loss=loss, optim=optim, buffer=rb, updater=updater,
+                   stats=EpisodeStats(int(cfg.env.num_envs), n_cars))
     if resume_ckpt is not None:
-        net.load_state_dict(resume_ckpt["policy"]["state_dict"])
-        loss.load_state_dict(resume_ckpt["loss"])
-        optim.load_state_dict(resume_ckpt["optim"])
-        c = resume_ckpt["counters"]
-        frames, agent_steps, updates, n_batches, n_evals = (c["frames"], c["agent_steps"], c["updates"],
-                                                            c["batches"], c["evals"])
-        update_credit, elapsed_before = c["update_credit"], c.get("elapsed", 0.0)
-        buf = resume_ckpt.get("buffer")
-        if buf is not None and buf["data"] is not None:
-            rb.extend(buf["data"])
-            rb._writer._cursor = buf["cursor"]
-        if per is not None and resume_ckpt.get("priorities") is not None:
-            per.load_state_dict(resume_ckpt["priorities"])
-        stats.load_state_dict(resume_ckpt["stats"])
-        history = resume_ckpt.get("history", [])
-        best = resume_ckpt.get("best", best)
-        if hasattr(updater, "counter"):  # HardUpdate: updates since the last copy
-            updater.counter = resume_ckpt.get("updater_counter", 0)
-        torch.set_rng_state(resume_ckpt["rng"]["torch"])
+        S.load_state_dict(resume_ckpt["state"])
+    lower_bound = makespan_lower_bound(scenario, eval_options)
 
     logger = None
     if cfg.logger.backend == "tensorboard":
         from torchrl.record.loggers import TensorboardLogger
 
         logger = TensorboardLogger(exp_name=str(cfg.logger.exp_name), log_dir=str(run_dir / "tb"))
-    elif cfg.logger.backend != "none":
-        raise ValueError(f"logger.backend: unknown {cfg.logger.backend!r}; use tensorboard or none")
 
     def log(name: str, value: float) -> None:
         if logger is not None:
-            logger.log_scalar(name, float(value), step=frames)
+            logger.log_scalar(name, float(value), step=S.frames)
+
+    def wall() -> float:
+        return S.elapsed_s + time.time() - t_start
 
     meta = {"scenario": scenario.to_dict(), "seed": seed, "preset": cfg.preset, "legal_actions": masked,
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
-                            "max_steps": int(cfg.env.eval_max_steps), "arrival": OmegaConf.to_container(
-                                cfg.env, resolve=True)["arrival"], "pixels_per_cell": int(cfg.env.pixels_per_cell)}}
+                            "max_steps": int(cfg.env.eval_max_steps),
+                            "arrival": OmegaConf.to_container(cfg.env, resolve=True)["arrival"],
+                            "pixels_per_cell": int(cfg.env.pixels_per_cell), **rule_options(cfg)}}
     model_cfg = {**OmegaConf.to_container(cfg.model, resolve=True), "ppc": int(cfg.env.pixels_per_cell)}
 
+    def policy_meta(ev: dict[str, Any] | None) -> dict[str, Any]:
+        at = ev or {"frames": S.frames, "agent_steps": S.agent_steps}
+        return {**meta, "frames": at["frames"], "agent_steps": at["agent_steps"],
+                "evaluation": ev and {k: ev[k] for k in ("success", "arrived", "collisions", "makespan")}}
+
     def save_checkpoint() -> Path:
-        n_buf = len(rb)
-        data = rb.storage[:n_buf].clone() if n_buf else None
+        before = S.elapsed_s
+        S.elapsed_s = wall()  # the checkpoint's total; this process goes on counting from t_start
         ckpt = {"kind": CHECKPOINT_KIND, "config": OmegaConf.to_container(cfg, resolve=True),
-                "policy": {"model": model_cfg, "in_shape": list(obs_shape), "state_dict": net.state_dict(),
-                           "meta": {**meta, "frames": frames, "agent_steps": agent_steps}},
-                "loss": loss.state_dict(), "optim": optim.state_dict(),
-                "buffer": {"data": data, "cursor": int(rb._writer._cursor), "size": size},
-                "counters": {"frames": frames, "agent_steps": agent_steps, "updates": updates, "batches": n_batches,
-                             "evals": n_evals, "update_credit": update_credit,
-                             "elapsed": elapsed_before + time.time() - t_start},
-                "priorities": per.state_dict() if per is not None else None,
-                "stats": stats.state_dict(), "history": history, "best": best,
-                "updater_counter": getattr(updater, "counter", 0),
-                "rng": {"torch": torch.get_rng_state()}}
-        return atomic_torch_save(ckpt, checkpoint_path(run_dir))
+                "scenario": scenario.to_dict(),
+                "policy": policy_record(net, model_cfg, policy_meta(None)),
+                "best_policy": (policy_record(net, model_cfg, policy_meta(S.best), S.best_weights)
+                                if S.best_weights is not None else None),
+                "state": S.state_dict()}
+        try:
+            return atomic_torch_save(ckpt, checkpoint_path(run_dir))
+        finally:
+            S.elapsed_s = before
+
+    strip_cache: dict[str, Any] = {}
+
+    def log_strip(res) -> None:
+        """The Fig. 7 strip (``cr-figures steps``) of the rollout; redrawn only when the rollout changed."""
+        from cr_torchrl.viz import strip_array
+
+        key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
+        if strip_cache.get("key") != key:
+            strip_cache.update(key=key, img=strip_array(to_strategies(res, {"kind": "dqn"})))
+        logger.experiment.add_image("eval/rollout", strip_cache["img"], global_step=S.frames, dataformats="HWC")
 
     def evaluate() -> dict[str, Any]:
-        nonlocal n_evals
-        res = greedy_rollout(net, scenario, eval_options, frames=bool(cfg.logger.eval_image), legal=masked)
-        n_evals += 1
-        ev = {"frames": frames, "agent_steps": agent_steps, "success": res.success, "complete": res.complete,
+        res = greedy_rollout(policy, eval_env)
+        S.evals += 1
+        ev = {"frames": S.frames, "agent_steps": S.agent_steps, "success": res.success, "complete": res.complete,
               "arrived": sum(res.arrived.values()), "collisions": res.collisions, "makespan": res.makespan,
-              "steps": res.steps, "reward": float(np.mean(list(res.rewards.values()))),
-              "wall": elapsed_before + time.time() - t_start}
+              "makespan_arrived": res.makespan_arrived, "steps": res.steps,
+              "reward": float(np.mean(list(res.rewards.values()))), "wall": wall()}
+        S.history.append(ev)
+        if ev["success"] and S.first_solve is None:
+            S.first_solve = ev
+        if S.best is None or eval_rank(ev) > eval_rank(S.best):
+            S.best = ev
+            S.best_weights = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            save_policy_file(run_dir / cfg.train.policy_file, net, model_cfg, policy_meta(ev))
         log("eval/success", float(res.success))
         log("eval/arrived_frac", ev["arrived"] / n_cars)
         log("eval/collisions", res.collisions)
-        log("eval/makespan", res.makespan)
         log("eval/reward_mean", ev["reward"])
-        if cfg.logger.eval_image and res.frames:
-            img = strip_image(res.frames)
-            if logger is not None:
-                logger.experiment.add_image("eval/rollout", img, global_step=frames, dataformats="HWC")
-        history.append(ev)
+        if res.makespan_arrived is not None:  # the cars that arrived: a point at every evaluation with arrivals
+            log("eval/makespan_arrived", res.makespan_arrived)
+        if res.complete:
+            log("eval/makespan", res.makespan)
+        if S.best["success"]:
+            log("eval/best_makespan", S.best["makespan"])
+        if logger is not None and cfg.logger.eval_image:
+            log_strip(res)
         return ev
 
     if resume_ckpt is None:
         OmegaConf.save(cfg, run_dir / "train_config.yaml")
     collector = Collector(env, explore_policy, frames_per_batch=int(cfg.collector.frames_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False)
-    collector.set_seed(seed + frames)
+    collector.set_seed(seed + S.frames)
 
+    total_frames = int(cfg.collector.total_frames)
+    max_agent_steps = cfg.collector.max_agent_steps
+    batch_size = int(cfg.buffer.batch_size)
     gamma, n_steps = float(cfg.loss.gamma), int(cfg.loss.n_steps)
     eps_frames = (cfg.exploration.decay_frames if cfg.exploration.decay_frames is not None
                   else cfg.exploration.decay_frac * total_frames)
     lr_end = cfg.optim.lr_end
     init_random = int(cfg.collector.init_random_frames)
-    progress = Progress(str(cfg.logger.progress), total_frames)
+    progress = Progress(str(cfg.logger.progress), total_frames, initial=S.frames)
     n_copies = int(cfg.env.num_envs)
     spread = float(cfg.exploration.spread)
     eps_pow = (1.0 + spread * torch.arange(n_copies, dtype=torch.float32).view(-1, 1) / max(n_copies - 1, 1)
                if spread > 0 and n_copies > 1 else torch.ones(()))
-    next_eval = (frames // int(cfg.train.eval_interval) + 1) * int(cfg.train.eval_interval)
-    ckpt_int = int(cfg.train.checkpoint_interval)
-    next_ckpt = (frames // ckpt_int + 1) * ckpt_int if ckpt_int > 0 else math.inf
-    t_log, f_log = time.time(), frames
+
+    def eval_interval() -> int:
+        return int(cfg.train.eval_interval_solved if S.first_solve else cfg.train.eval_interval)
+
+    next_eval = (S.frames // eval_interval() + 1) * eval_interval()
+    ckpt_s = float(cfg.train.checkpoint_minutes) * 60.0
+    next_ckpt = time.time() + ckpt_s if ckpt_s > 0 else math.inf
+    t_log, f_log = time.time(), S.frames
     last_loss, last_q, recent_eps = float("nan"), float("nan"), []
+    stop_mode = str(cfg.train.stop)
     stopped_reason = "budget"
-    solved_at: dict[str, Any] | None = best.get("at") if best.get("success") else None
 
-    try:
-        for data in collector:
-            if data.ndim == 1:
-                data = data.unsqueeze(0)
-            bf = data.numel()
-            frames += bf
-            n_batches += 1
-            # exploration and learning-rate schedules (set directly: EGreedyModule.step is a Python loop)
-            eps = linear(cfg.exploration.eps_start, cfg.exploration.eps_end, frames / max(eps_frames, 1))
-            explore.eps = (torch.ones(()) if frames < init_random else eps ** eps_pow)
-            lr = float(cfg.optim.lr) if lr_end is None else linear(
-                float(cfg.optim.lr), float(lr_end), frames / max(cfg.optim.lr_decay_frac * total_frames, 1))
-            for g in optim.param_groups:
-                g["lr"] = lr
+    def should_stop() -> str | None:
+        """After an evaluation: the reason to stop under ``train.stop``, or None."""
+        if S.first_solve is None or stop_mode == "budget":
+            return None
+        if stop_mode == "first_solve":
+            return "solved"
+        if lower_bound is not None and S.best["makespan"] <= lower_bound:
+            return "lower bound reached"
+        if S.frames >= S.first_solve["frames"] * (1.0 + float(cfg.train.patience)):
+            return "patience"
+        return None
 
-            stats.update(data)
-            mask = data.get((GROUP, "mask"))
-            new = int(mask.sum())
-            agent_steps += new
-            qv = data.get((GROUP, "chosen_action_value"), None)
-            if qv is not None and new:
-                last_q = float(qv.reshape(mask.shape)[mask].mean())
-            idx = rb.extend(nstep_car_transitions(data, n_steps, gamma))
-            if per is not None:
-                per.add(idx)
+    with StopSignals() as signals:
+        try:
+            for data in collector:
+                if data.ndim == 1:
+                    data = data.unsqueeze(0)
+                S.frames += data.numel()
+                S.batches += 1
+                # exploration and learning-rate schedules (set directly: EGreedyModule.step is a Python loop)
+                eps = linear(cfg.exploration.eps_start, cfg.exploration.eps_end, S.frames / max(eps_frames, 1))
+                explore.eps = (torch.ones(()) if S.frames < init_random else eps ** eps_pow)
+                lr = float(cfg.optim.lr) if lr_end is None else linear(
+                    float(cfg.optim.lr), float(lr_end), S.frames / max(cfg.optim.lr_decay_frac * total_frames, 1))
+                for g in optim.param_groups:
+                    g["lr"] = lr
 
-            if frames >= init_random and len(rb) >= int(cfg.buffer.batch_size):
-                update_credit += float(cfg.optim.replay_ratio) * new / int(cfg.buffer.batch_size)
-                n_up = int(update_credit)
-                update_credit -= n_up
-                for _ in range(n_up):
-                    sample = rb.sample() if per is None else per.sample(rb, int(cfg.buffer.batch_size))
-                    out = loss(sample)
-                    optim.zero_grad(set_to_none=True)
-                    out["loss"].backward()
-                    if cfg.optim.max_grad_norm is not None:
-                        torch.nn.utils.clip_grad_norm_(loss.parameters(), float(cfg.optim.max_grad_norm))
-                    optim.step()
-                    updater.step()
-                    if per is not None:
-                        per.update(sample.get("index"), sample.get("td_error"))
-                    updates += 1
-                    last_loss = float(out["loss"].detach())
+                S.stats.update(data)
+                mask = data.get((GROUP, "mask"))
+                new = int(mask.sum())
+                S.agent_steps += new
+                qv = data.get((GROUP, "chosen_action_value"), None)
+                if qv is not None and new:
+                    last_q = float(qv.reshape(mask.shape)[mask].mean())
+                rb.extend(nstep_car_transitions(data, n_steps, gamma))
 
-            eps_done = stats.pop()
-            recent_eps = (recent_eps + eps_done)[-200:]
-            if eps_done:
-                rets = np.stack([e["ret"] for e in eps_done])
-                for i, v in enumerate(scenario.vehicles):
-                    log(f"train/episode_reward/car{v.id}", rets[:, i].mean())
-                log("train/episode_reward_mean", rets.mean())
-                log("train/success_rate", np.mean([e["success"] for e in eps_done]))
-                log("train/collisions_per_episode", np.mean([e["coll"] for e in eps_done]))
-                log("train/episode_length", np.mean([e["len"] for e in eps_done]))
-            if n_batches % int(cfg.logger.log_interval) == 0:
-                now = time.time()
-                fps = (frames - f_log) / max(now - t_log, 1e-9)
-                t_log, f_log = now, frames
-                log("train/loss", last_loss)
-                log("train/q_mean", last_q)
-                log("train/epsilon", float(explore.eps.float().mean()))
-                log("train/lr", lr)
-                log("train/frames_per_s", fps)
-                log("train/agent_steps", agent_steps)
-                log("train/updates", updates)
+                if S.frames >= init_random and len(rb) >= batch_size:
+                    S.update_credit += float(cfg.optim.replay_ratio) * new / batch_size
+                    n_up = int(S.update_credit)
+                    S.update_credit -= n_up
+                    for _ in range(n_up):
+                        sample = rb.sample()
+                        out = loss(sample)
+                        optim.zero_grad(set_to_none=True)
+                        out["loss"].backward()
+                        if cfg.optim.max_grad_norm is not None:
+                            torch.nn.utils.clip_grad_norm_(loss.parameters(), float(cfg.optim.max_grad_norm))
+                        optim.step()
+                        updater.step()
+                        if prioritized:  # the loss wrote the squared TD error; the priority is its root
+                            sample.set("priority", sample.get("td_error").sqrt())
+                            rb.update_tensordict_priority(sample)
+                        S.updates += 1
+                        last_loss = float(out["loss"].detach())
 
-            info = {"eps": float(explore.eps.float().mean()), "loss": last_loss, "q": last_q, "upd": updates,
-                    "succ": float(np.mean([e["success"] for e in recent_eps])) if recent_eps else float("nan"),
-                    "best_eval": f"{best.get('arrived', 0)}/{n_cars}"}
-            progress.update(frames, total_frames, info)
+                eps_done = S.stats.pop()
+                recent_eps = (recent_eps + eps_done)[-200:]
+                if eps_done:
+                    rets = np.stack([e["ret"] for e in eps_done])
+                    for i, v in enumerate(scenario.vehicles):
+                        log(f"train/episode_reward/car{v.id}", rets[:, i].mean())
+                    log("train/episode_reward_mean", rets.mean())
+                    log("train/success_rate", np.mean([e["success"] for e in eps_done]))
+                    log("train/collisions_per_episode", np.mean([e["coll"] for e in eps_done]))
+                    log("train/episode_length", np.mean([e["len"] for e in eps_done]))
+                if S.batches % int(cfg.logger.log_interval) == 0:
+                    now = time.time()
+                    fps = (S.frames - f_log) / max(now - t_log, 1e-9)
+                    t_log, f_log = now, S.frames
+                    log("train/loss", last_loss)
+                    log("train/q_mean", last_q)
+                    log("train/epsilon", float(explore.eps.float().mean()))
+                    log("train/lr", lr)
+                    log("train/frames_per_s", fps)
+                    log("train/agent_steps", S.agent_steps)
+                    log("train/updates", S.updates)
 
-            if frames >= next_eval:
-                next_eval += int(cfg.train.eval_interval)
-                ev = evaluate()
-                if ev["arrived"] > best.get("arrived", -1) or (ev["success"] and not best.get("success")):
-                    best = {**ev, "at": ev}
-                progress.update(frames, total_frames, {**info, "eval": f"{ev['arrived']}/{n_cars} "
-                                f"coll={ev['collisions']} T={ev['makespan']}"}, force=True)
-                if ev["success"]:
-                    solved_at = solved_at or ev
-                    if cfg.train.stop_on_solve:
-                        stopped_reason = "solved"
+                best = S.best or {}
+                info = {"eps": float(explore.eps.float().mean()), "loss": last_loss, "q": last_q, "upd": S.updates,
+                        "succ": float(np.mean([e["success"] for e in recent_eps])) if recent_eps else float("nan"),
+                        "best": (f"T={best['makespan']}" if best.get("success") else
+                                 f"{best.get('arrived', 0)}/{n_cars}")}
+                progress.update(S.frames, total_frames, info)
+
+                if S.frames >= next_eval:
+                    ev = evaluate()
+                    next_eval = (S.frames // eval_interval() + 1) * eval_interval()
+                    progress.update(S.frames, total_frames, {**info, "eval": f"{ev['arrived']}/{n_cars} "
+                                    f"coll={ev['collisions']} T={ev['makespan']}"}, force=True)
+                    reason = should_stop()
+                    if reason:
+                        stopped_reason = reason
                         break
-            if frames >= next_ckpt:
-                next_ckpt += ckpt_int
-                save_checkpoint()
-            if frames >= total_frames:
-                break
-            if max_agent_steps is not None and agent_steps >= int(max_agent_steps):
-                stopped_reason = "agent-step budget"
-                break
-    finally:
-        collector.shutdown()
-        progress.close()
+                if signals.received is not None:
+                    stopped_reason = "interrupted"
+                    break
+                if time.time() >= next_ckpt:
+                    save_checkpoint()
+                    next_ckpt = time.time() + ckpt_s
+                if S.frames >= total_frames:
+                    break
+                if max_agent_steps is not None and S.agent_steps >= int(max_agent_steps):
+                    stopped_reason = "agent-step budget"
+                    break
+        finally:
+            collector.shutdown()
+            progress.close()
 
-    final = evaluate() if not history or history[-1]["frames"] != frames else history[-1]
-    save_checkpoint()
-    save_policy_file(run_dir / cfg.train.policy_file, net, model_cfg,
-                     {**meta, "frames": frames, "agent_steps": agent_steps})
-    wall = elapsed_before + time.time() - t_start
-    result = {"scenario": scenario.name, "n_cars": n_cars, "stopped": stopped_reason, "solved": bool(final["success"]),
-              "first_solved": solved_at, "final": final, "frames": frames, "agent_steps": agent_steps,
-              "updates": updates, "wall_s": wall, "run_dir": str(run_dir), "seed": seed, "preset": cfg.preset,
-              "backend": cfg.env.backend}
-    (run_dir / "result.json").write_text(json.dumps(result, indent=1, default=str))
+        final = evaluate() if not S.history or S.history[-1]["frames"] != S.frames else S.history[-1]
+        save_checkpoint()
+        wall_s = wall()
+        best = S.best
+        result = {"scenario": scenario.name, "scenario_file": str(cfg.scenario), "n_cars": n_cars,
+                  "stopped": stopped_reason, "signal": signals.name, "stop": stop_mode,
+                  "solved": bool(best["success"]), "lower_bound": lower_bound,
+                  "best_makespan": best["makespan"] if best["success"] else None,
+                  "first_solve": S.first_solve, "best": best, "final": final,
+                  "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
+                  "wall_s": wall_s, "run_dir": str(run_dir), "seed": seed, "preset": cfg.preset,
+                  "backend": cfg.env.backend, "replay": "prioritized" if prioritized else "uniform",
+                  "rules": str(cfg.env.rules), "grid_rules": eval_env_rules(eval_env)}
+        atomic_write_json(run_dir / "result.json", result)
     if logger is not None:
-        hp = flatten(cfg)
-        hp = {k: v for k, v in hp.items() if not k.startswith("scenario.")} | {"scenario.name": scenario.name}
-        logger.experiment.add_hparams(hp, {"hparam/final_success": float(final["success"]),
-                                           "hparam/final_arrived_frac": final["arrived"] / n_cars,
-                                           "hparam/final_makespan": float(final["makespan"]),
-                                           "hparam/frames": float(frames)}, run_name="hparams")
+        hp = {k: v for k, v in flatten(cfg).items() if k != "resume"}
+        fs = S.first_solve
+        logger.experiment.add_hparams(hp, {"hparam/solved": float(best["success"]),
+                                           "hparam/best_makespan": float(best["makespan"]) if best["success"]
+                                           else float("nan"),
+                                           "hparam/arrived_frac": best["arrived"] / n_cars,
+                                           "hparam/first_solve_frames": float(fs["frames"]) if fs else float("nan"),
+                                           "hparam/frames": float(S.frames)}, run_name="hparams")
         logger.experiment.flush()
-    print(f"[cr-train] {scenario.name}: {stopped_reason}; final greedy rollout {final['arrived']}/{n_cars} arrived, "
-          f"{final['collisions']} collisions, makespan {final['makespan']}; frames {frames}, agent-steps "
-          f"{agent_steps}, {wall:.1f} s; run dir {run_dir}", flush=True)
+    if stopped_reason == "interrupted":
+        print(f"[cr-train] {scenario.name}: interrupted by {signals.name} at frame {S.frames}; saved "
+              f"{checkpoint_path(run_dir)}, {cfg.train.policy_file} and result.json; continue with: cr-train "
+              f"resume={run_dir}", flush=True)
+    else:
+        first = f"first solve at frame {S.first_solve['frames']} (makespan {S.first_solve['makespan']}), " \
+            if S.first_solve else ""
+        bm = (f"best makespan {best['makespan']} (lower bound {lower_bound})" if best["success"] else
+              f"best {best['arrived']}/{n_cars} arrived")
+        print(f"[cr-train] {scenario.name}: stopped: {stopped_reason}; {first}{bm}; frames {S.frames}, agent-steps "
+              f"{S.agent_steps}, {wall_s:.1f} s; run dir {run_dir}", flush=True)
     return result
 
 
 # ------------------------------------------------------------------------------------------------------
 # Hydra entry point
 # ------------------------------------------------------------------------------------------------------
-def _run(cfg: DictConfig) -> float:
-    from hydra.core.hydra_config import HydraConfig
+class Refused(Exception):
+    """A one-line error for the user (bad config, bad file): printed as ``cr-train: error: ...``."""
 
+
+def _resume_config(cfg: DictConfig, overrides: list[str]) -> tuple[DictConfig, dict, Path]:
+    """The saved config of ``cfg.resume`` with the explicit overrides of this command line on top."""
     from cr_torchrl.checkpoint import find_checkpoint, load_checkpoint
+    from cr_torchrl.config import TrainConfig
+
+    path = find_checkpoint(cfg.resume)
+    ckpt = load_checkpoint(path)
+    saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), ckpt["config"])
+    extra = [o.lstrip("+") for o in overrides if o.split("=")[0].lstrip("+~") != "resume" and not o.startswith("~")]
+    if extra:
+        validate(OmegaConf.merge(saved, OmegaConf.from_dotlist(extra)))
+        saved = OmegaConf.merge(saved, OmegaConf.from_dotlist(extra))
+    saved.resume = None
+    return saved, ckpt, path
+
+
+def _run(cfg: DictConfig) -> None:
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    from cr_opt.scenario import ScenarioError
+    from cr_torchrl.checkpoint import CheckpointError
 
     hc = HydraConfig.get()
+    multirun = hc.mode == RunMode.MULTIRUN
     run_dir = Path(hc.runtime.output_dir)
-    ckpt = None
-    if cfg.resume:
-        path = find_checkpoint(cfg.resume)
-        ckpt = load_checkpoint(path)
-        saved = OmegaConf.create(ckpt["config"])
-        # the saved config, plus what this command line sets explicitly (e.g. a larger budget)
-        extra = [o for o in hc.overrides.task if not o.split("=")[0].lstrip("+~") == "resume"]
-        if extra:
-            saved = OmegaConf.merge(saved, OmegaConf.from_dotlist([o.lstrip("+") for o in extra]))
-        saved.resume = None
-        cfg = saved
-        run_dir = path.parent.parent if path.parent.name == "checkpoints" else run_dir
-        print(f"[cr-train] resuming {path} at frame {ckpt['counters']['frames']} into {run_dir}", flush=True)
-    result = train(cfg, run_dir, resume_ckpt=ckpt)
-    return float(result["final"]["arrived"]) / result["n_cars"]
+    try:
+        overrides = list(hc.overrides.task)
+        validate(cfg)
+        ckpt, scenario = None, None
+        if cfg.resume:
+            cfg.resume = hydra.utils.to_absolute_path(str(cfg.resume))
+            cfg, ckpt, path = _resume_config(cfg, overrides)
+            if not any(o.lstrip("+").split("=")[0] == "scenario" for o in overrides):
+                scenario = ckpt["scenario"]  # the scenario the run was trained on, even if its file moved
+            run_dir = path.parent.parent if path.parent.name == "checkpoints" else run_dir
+            print(f"[cr-train] resuming {path} at frame {ckpt['state']['frames']} into {run_dir}", flush=True)
+        elif Path(str(cfg.scenario)).suffix in (".yaml", ".yml"):
+            cfg.scenario = hydra.utils.to_absolute_path(str(cfg.scenario))  # jobs may run from another cwd
+        result = train(cfg, run_dir, resume_ckpt=ckpt, scenario=scenario)
+    except (ConfigError, ScenarioError, CheckpointError, FileNotFoundError) as e:
+        _job_failed(run_dir, e, multirun)
+        raise Refused(str(e)) from None
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:  # noqa: BLE001 - in a sweep a failed job is a row of the summary, not an abort
+        if not multirun:
+            raise
+        _job_failed(run_dir, e, multirun)
+        return
+    if result["stopped"] == "interrupted":
+        if multirun:
+            from cr_torchrl.sweep import write_summary
+
+            write_summary(Path(hc.sweep.dir))
+        raise SystemExit(128 + int(getattr(signal, result["signal"] or "SIGINT")))
+
+
+def _job_failed(run_dir: Path, e: BaseException, multirun: bool) -> None:
+    """Record a job's error in its folder (the sweep summary's row); in a sweep, say so and go on."""
+    if multirun:
+        from cr_torchrl.sweep import record_job_error
+
+        record_job_error(run_dir, e)
+        print(f"[cr-train] job failed ({type(e).__name__}: {e}); the sweep goes on; see {run_dir}", file=sys.stderr,
+              flush=True)
 
 
 def main() -> None:
     import hydra
 
     register_configs()
-    app = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(_run)
-    app()
+    app = hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")(_run_checked)
+    try:
+        app()
+    except KeyboardInterrupt:
+        print("\n[cr-train] aborted (a second interrupt): no final save; the last periodic checkpoint stands",
+              file=sys.stderr)
+        sys.exit(130)
+    from cr_torchrl.sweep import FAILED_JOBS
+
+    if FAILED_JOBS:  # a sweep ran every job, and some failed: their rows say why
+        print(f"[cr-train] {len(FAILED_JOBS)} job(s) of the sweep failed: {FAILED_JOBS}", file=sys.stderr)
+        sys.exit(1)
+
+
+def _run_checked(cfg: DictConfig) -> None:
+    try:
+        _run(cfg)
+    except Refused as e:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.get().mode != RunMode.MULTIRUN:  # in a sweep the job's row holds it (printed once)
+            print(f"cr-train: error: {e}", file=sys.stderr, flush=True)
+            raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

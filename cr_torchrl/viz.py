@@ -63,6 +63,21 @@ def save_strip(strategies: Strategies, path: str | Path, cols: int | None = None
 
     A long strategy (e.g. a rollout that never arrives, up to the 500-step limit) gets ``max_panels``
     panels at evenly spread steps, each labelled with its step."""
+    fig = strip_figure(strategies, cols, max_panels)
+    return atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150))
+
+
+def strip_array(strategies: Strategies, max_panels: int = 24, dpi: int = 90) -> np.ndarray:
+    """The same strip as an ``[H, W, 3]`` uint8 image (TensorBoard's ``eval/rollout``)."""
+    fig = strip_figure(strategies, None, max_panels)
+    fig.set_dpi(dpi)
+    canvas = fig.canvas
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def strip_figure(strategies: Strategies, cols: int | None = None, max_panels: int = 48):
+    """The matplotlib Figure of :func:`save_strip` (no pyplot)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
@@ -133,4 +148,4 @@ def save_strip(strategies: Strategies, path: str | Path, cols: int | None = None
         title += f" ({steps} of {strategies.makespan + 1} steps shown)"
     fig.suptitle(title, fontsize=9)
     fig.tight_layout(pad=0.3, h_pad=0.4, w_pad=0.3, rect=(0, 0, 1, 1 - 0.3 / fig_h))  # room for the title
-    return atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=150))
+    return fig

@@ -1,5 +1,6 @@
-"""cr-rollout and the strategies file: greedy rollout mechanics, cr-strategies/1 round trip and validation
-errors, the incomplete case (file written with complete: false, non-zero exit)."""
+"""cr-rollout and the strategies file: greedy rollout mechanics (through the training's policy module and
+env, legal-move mask included), cr-strategies/1 round trip and validation errors, the incomplete case
+(file written with complete: false, non-zero exit)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from cr_opt.strategies import StrategiesError, load_strategies, validate_strateg
 from cr_torchrl.envs.options import EnvOptions
 from cr_torchrl.grid.rules import FL, FR, B, F
 from cr_torchrl.models import SharedCNN, save_policy_file
-from cr_torchrl.rollout import greedy_rollout, main, to_strategies
+from cr_torchrl.rollout import greedy_policy, greedy_rollout, main, make_eval_env, rollout_net, to_strategies
 
 PATH_1V = [B, B, FR, FR, F, FR, FL, F]  # car 0 of parking_1v: back out into the lower slot, then drive right
 
@@ -33,15 +34,34 @@ class Scripted(torch.nn.Module):
 
 
 def test_greedy_rollout_scripted_path():
-    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), frames=True)
+    res = rollout_net(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), legal=False)
     assert res.complete and res.success and res.collisions == 0
-    assert res.makespan == len(PATH_1V) == res.steps
+    assert res.makespan == len(PATH_1V) == res.steps == res.makespan_arrived
     assert res.states[0][0].front == (6, 8) and res.states[0][-1].front == (12, 6)
-    assert len(res.frames) == res.steps + 1
+
+
+def test_greedy_rollout_acts_through_the_policy_module_and_its_mask():
+    """The rollout uses the training's q_policy: with the legal-move mask a preferred move into a wall is
+    never taken (the best legal one, Stop on a tie, is); without the mask it is, and collides."""
+    env = make_eval_env("parking_1v", EnvOptions(pixels_per_cell=2, max_steps=5), legal=True)
+    res = greedy_rollout(greedy_policy(Scripted([FR] * 5), env, legal=True), env)  # FR: into the wall at start
+    assert res.collisions == 0 and res.looped and not res.complete
+    free = rollout_net(Scripted([FR] * 5), "parking_1v", EnvOptions(pixels_per_cell=2, max_steps=5), legal=False)
+    assert free.collisions >= 1
+    seen = []
+
+    class Spy(Scripted):
+        def forward(self, obs):
+            seen.append(obs.shape)
+            return super().forward(obs)
+
+    env = make_eval_env("parking_1v", EnvOptions(pixels_per_cell=2), legal=True)
+    assert greedy_rollout(greedy_policy(Spy(PATH_1V), env, legal=True), env).success
+    assert seen[0] == (1, 1, 3, 28, 28)  # the env's own observations, [copies, cars, 3, H, W]
 
 
 def test_strategies_round_trip(tmp_path):
-    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2))
+    res = rollout_net(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), legal=False)
     st = to_strategies(res, {"kind": "dqn", "checkpoint": "x.pt", "seed": 0, "commit": None})
     path = write_strategies(tmp_path / "s.json", st)
     back = load_strategies(path)
@@ -61,7 +81,7 @@ def test_strategies_round_trip(tmp_path):
     (lambda d: d["source"].update(kind="oracle"), "source.kind"),
 ])
 def test_strategies_validation_errors(tmp_path, mutate, field):
-    res = greedy_rollout(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2))
+    res = rollout_net(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), legal=False)
     d = to_strategies(res, {"kind": "dqn"}).to_dict()
     mutate(d)
     with pytest.raises(StrategiesError, match=field.replace("[", r"\[").replace("]", r"\]")):

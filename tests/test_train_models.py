@@ -13,7 +13,9 @@ from cr_torchrl.models import CellDecoder, SharedCNN, build_qnet, load_policy_fi
 def test_cell_decoder_reads_every_cell(ppc):
     core, rend = build_core("parking_4v", EnvOptions(pixels_per_cell=ppc))
     obs = torch.from_numpy(rend.render(core.reset(1)))[0]  # [4 cars, 3, H, W]
-    cls = CellDecoder(ppc)(obs).argmax(1)  # [4, 14, 14]; image row 0 is y = 13
+    dec = CellDecoder(ppc)
+    cls = dec(obs).argmax(1)  # [4, 14, 14]; image row 0 is y = 13
+    goal = dec.n_colour - 2  # a goal's class is its car colour's class + this (the palette may grow)
 
     def at(car, x, y):
         return int(cls[car, 13 - y, x])
@@ -22,10 +24,10 @@ def test_cell_decoder_reads_every_cell(ppc):
         assert at(car, *v.start.front) == 2 and at(car, *v.start.back) == 3  # ego car: orange front/back
         gf = v.goal.front
         if not any(tuple(gf) in (o.start.front, o.start.back) for o in core.scenario.vehicles):
-            assert at(car, *gf) == 12  # its own goal (front), not covered by a car
+            assert at(car, *gf) == 2 + goal  # its own goal (front), not covered by a car
     assert at(1, 0, 0) == 1 and at(1, 1, 6) == 0  # wall, free
     assert at(1, 6, 8) == 4  # car 0 seen by car 1: the first other car, cyan front
-    assert at(1, 12, 6) == 14  # car 0's goal seen by car 1: cyan goal front
+    assert at(1, 12, 6) == 4 + goal  # car 0's goal seen by car 1: cyan goal front
 
 
 def test_shared_cnn_any_leading_dims_and_policy_file(tmp_path):

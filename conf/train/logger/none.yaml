@@ -1,0 +1,2 @@
+backend: none
+eval_image: false
