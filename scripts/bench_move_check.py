@@ -8,10 +8,10 @@ Per lot and rules variant: the planner's makespan (proven optimal or not), then 
 ``trajectories.json``: the status, the cars whose single-car OBCA stage failed at its first step time
 (``obca1``) and at every step time it tried (``obca*``), the verification and the wall time. Per car the
 smallest swept-body clearance of its plan's moves is listed too (the move check's measure: the body swept
-along cr_opt's Bezier interpolation, to the obstacles). Variants: ``plain`` (the paper's rules), ``body``
-(the body rules, the move check as in the defaults), ``move`` (the body rules with the move check at
-``--move-clearance``), ``nomove`` (the body rules, the move check off), ``cost`` (``nomove``, and the
-planner's ``move_cost``: among the plans of least makespan it prefers moves whose swept body keeps clear).
+along cr_opt's Bezier interpolation, to the obstacles). Variants: ``plain`` (the paper's rules),
+``body`` (the body rules as they are by default), ``nomove`` (the body rules, the move check off), ``move``
+(the move check on every move, at ``--move-clearance``), ``reverse`` (on the reversing moves only, at
+``--reverse-clearance``), ``start`` (on the moves from a car's start pose only, at ``--start-clearance``).
 Run it under the heavy-job lock: ``flock /tmp/cr_heavy.lock python scripts/bench_move_check.py ...``.
 """
 
@@ -33,12 +33,13 @@ from cr_torchrl.planner import plan
 from cr_torchrl.planner.check import check_strategies
 
 
-def variants(move_clearance: float, move_cost: float) -> dict:
-    """name -> (rules, the planner's move_cost)."""
-    return {"plain": (make_rules("plain"), 0.0), "body": (make_rules("body"), 0.0),
-            "nomove": (make_rules("body", move_clearance=None), 0.0),
-            "move": (make_rules("body", move_clearance=move_clearance), 0.0),
-            "cost": (make_rules("body", move_clearance=None), move_cost)}
+def variants(move_clearance: float, reverse_clearance: float, start_clearance: float) -> dict:
+    """name -> rules."""
+    return {"plain": make_rules("plain"), "body": make_rules("body"),
+            "nomove": make_rules("body", move_clearance=None),
+            "move": make_rules("body", move_clearance=move_clearance, move_check="all"),
+            "reverse": make_rules("body", move_clearance=reverse_clearance, move_check="reverse"),
+            "start": make_rules("body", move_clearance=start_clearance, move_check="start")}
 
 
 def lot_files(args: list[str]) -> list[Path]:
@@ -93,10 +94,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=float, default=30.0, help="planner time budget per plan (s)")
     ap.add_argument("--time-limit", type=float, default=150.0, help="cr-opt time limit per solve (s)")
     ap.add_argument("--move-clearance", type=float, default=0.05, help="the 'move' variant's move clearance (m)")
-    ap.add_argument("--move-cost", type=float, default=10.0, help="the 'cost' variant's move cost (per metre)")
+    ap.add_argument("--reverse-clearance", type=float, default=-1.2,
+                    help="the 'reverse' variant: the move check on reversing moves only, at this clearance (m; "
+                         "negative: a tolerated penetration of the Bezier proxy path)")
+    ap.add_argument("--start-clearance", type=float, default=-0.5,
+                    help="the 'start' variant: the move check on the moves from a car's start pose only (m)")
     ap.add_argument("--no-opt", action="store_true", help="plan only")
     args = ap.parse_args(argv)
-    table = variants(args.move_clearance, args.move_cost)
+    table = variants(args.move_clearance, args.reverse_clearance, args.start_clearance)
     names = args.variants.split(",")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,9 +113,9 @@ def main(argv: list[str] | None = None) -> int:
         sc = load_scenario(f)
         solved: dict[str, dict] = {}
         for name in names:
-            rules, move_cost = table[name]
+            rules = table[name]
             t0 = time.perf_counter()
-            r = plan(sc, rules=rules, move_cost=move_cost, time_budget_s=args.budget)
+            r = plan(sc, rules=rules, time_budget_s=args.budget)
             t_plan = time.perf_counter() - t0
             row = {"lot": sc.name, "cars": sc.n_vehicles, "rules": name, "plan_status": r.status,
                    "makespan": r.makespan, "plan_s": t_plan}

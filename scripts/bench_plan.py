@@ -4,9 +4,8 @@
 
 Rows: every parking scenario under the cr-plan defaults (the body rules: no handover, 0.3 m between car
 bodies, 0.05 m to the obstacles, the move check off), "strict" (0.3 m to the obstacles too: a much harder
-proof), "cars-only" (the bodies may touch the obstacles, not overlap them), "move-cost" (the defaults and
-``move_cost=10``: among the least-makespan plans, moves whose Bezier-swept body keeps clear), and under the
-plain grid rules. Then the batch size
+proof), "cars-only" (the bodies may touch the obstacles, not overlap them), "nomove" (the move check off),
+and under the plain grid rules. Then the batch size
 of the expansion (nodes whose joint actions go through one core.step call) on parking_4v, and
 the full joint expansion against operator decomposition. Timings are the
 best of --repeat runs; the machine may be shared.
@@ -24,14 +23,10 @@ VARIANTS = (
     ("default", {"rules": "body"}),
     ("strict", {"rules": "body", "obstacle_clearance": 0.3}),
     ("cars-only", {"rules": "body", "obstacle_clearance": 0.0}),
-    ("move-cost", {"rules": "body", "move_cost": 10.0}),
+    ("nomove", {"rules": "body", "move_clearance": None}),
     ("plain", {"rules": "plain"}),
 )
 
-
-def check_options(opts: dict) -> dict:
-    """The rules of a variant, for the replay check (move_cost is the planner's, not a rule)."""
-    return {k: v for k, v in opts.items() if k != "move_cost"}
 
 
 def run(name: str, repeat: int, **kw):
@@ -61,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in (int(c) for c in args.cars.split(",")):
         for label, opts in VARIANTS:
             wall, r = run(f"parking_{n}v", args.repeat, time_budget_s=args.budget, **opts)
-            replay = check_strategies(r.strategies, **check_options(opts)).ok if r.found else False
+            replay = check_strategies(r.strategies, **opts).ok if r.found else False
             ok &= replay and r.optimal
             print(f"parking_{n}v  {label:<10} {wall:>7.2f} {r.expanded:>9} {r.generated:>10} "
                   f"{r.makespan if r.found else '-':>8} {r.total_moves if r.found else '-':>5} "

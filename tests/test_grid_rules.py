@@ -265,7 +265,8 @@ def test_body_in_obstacle_refused_under_body_allowed_under_plain():
 def test_swept_move_through_an_obstacle_refused_with_the_move_check():
     # parking_4v: a car in the lower slot's mouth, heading down, backs out swinging its rear (BL) into the
     # aisle. Both nominal poses clear the parked cars, but the body swept along cr_opt's Bezier between them
-    # cuts 0.09 m into one
+    # cuts 0.09 m into one: refused at a move clearance of 0.05 m, allowed by the default body rules (their
+    # move check tolerates 0.5 m of the Bezier proxy, from the start pose)
     from dataclasses import replace
 
     from cr_opt.scenario import Pose2, Vehicle
@@ -273,16 +274,20 @@ def test_swept_move_through_an_obstacle_refused_with_the_move_check():
     sc = load_scenario("parking_4v")
     car = Vehicle(id=0, start=Pose2((6, 5), (6, 6)), goal=Pose2((12, 6), (11, 6)))
     sc = replace(sc, vehicles=(car,))
-    for rules, refused in (("plain", False), ("body", False), (make_rules("body", move_clearance=0.05), True),
+    every = make_rules("body", move_clearance=0.05, move_check="all")
+    for rules, refused in (("plain", False), ("body", False), (every, True),
+                           (make_rules("body", move_clearance=0.05), True),  # from the start pose: refused too
                            (make_rules("body", move_clearance=None), False)):
         core = GridCore(sc, rules=rules)
         res = core.step(core.reset(), np.array([[BL]]))
         assert res.collided[0, 0] == refused, rules
         assert cells(res.state, 0) == (((6, 5), (6, 6)) if refused else ((6, 6), (7, 7)))
-        if refused:
+        if rules is every:
             t = core.tables
             assert t.obstacle[core._pose_id(np.array([6, 6]), np.array([7, 7]))] >= 0.05  # the end pose is clear
             assert t.swept[core._pose_id(np.array([6, 5]), np.array([6, 6])), BL] == pytest.approx(-0.09, abs=0.01)
+        if refused:
+            assert "comes 0.09" in core.explain(core.reset(), np.array([[BL]]), 0)
             assert "(the move check)" in core.explain(core.reset(), np.array([[BL]]), 0)
 
 
@@ -330,3 +335,30 @@ def test_pair_table_is_exact_within_its_reach_and_safe_beyond():
     close = core.too_close(np.stack([table.front[i], table.front[j]], 1), np.stack([table.back[i], table.back[j]], 1),
                            np.ones((len(i), 2), bool))[:, 0, 1]
     assert np.array_equal(close[i != j], (exact < 0.3)[i != j])
+
+
+def test_move_check_from_the_start_pose_only():
+    """move_check="start": the swept-body check covers a car's moves from its start pose (cr_opt holds it
+    there exactly, at rest), not the same move later in the episode."""
+    from dataclasses import replace
+
+    from cr_opt.scenario import Pose2, Vehicle
+
+    sc = load_scenario("parking_4v")
+    rules = make_rules("body", move_clearance=0.05, move_check="start")
+    at_pose = replace(sc, vehicles=(Vehicle(id=0, start=Pose2((6, 5), (6, 6)), goal=Pose2((12, 6), (11, 6))),))
+    core = GridCore(at_pose, rules=rules)
+    res = core.step(core.reset(), np.array([[BL]]))
+    assert res.collided[0, 0] and cells(res.state, 0) == ((6, 5), (6, 6))
+    # start one cell further up the slot: F brings the car to that pose, and BL from there is allowed
+    above = replace(sc, vehicles=(Vehicle(id=0, start=Pose2((6, 6), (6, 7)), goal=Pose2((12, 6), (11, 6))),))
+    core = GridCore(above, rules=rules)
+    res = core.step(core.reset(), np.array([[F]]))
+    assert not res.collided[0, 0] and cells(res.state, 0) == ((6, 5), (6, 6))
+    res = core.step(res.state, np.array([[BL]]))
+    assert not res.collided[0, 0] and cells(res.state, 0) == ((6, 6), (7, 7))
+    core = GridCore(above, rules=make_rules("body", move_clearance=0.05, move_check="all"))
+    res = core.step(core.step(core.reset(), np.array([[F]])).state, np.array([[BL]]))
+    assert res.collided[0, 0]  # the check on every move refuses it there too
+    with pytest.raises(ValueError, match="move_check: unknown value"):
+        Rules(move_clearance=0.0, move_check="first")

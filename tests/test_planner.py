@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from grid_helpers import small_scenario
 
-from cr_opt.scenario import load_scenario
+from cr_opt.scenario import ScenarioError, load_scenario
 from cr_opt.strategies import load_strategies
 from cr_torchrl.grid.rules import BODY, N_ACTIONS, GridCore, make_rules
 from cr_torchrl.planner import check_strategies, plan
@@ -186,7 +186,12 @@ def test_random_small_scenarios_match_brute_force():
     free = scenario(TINY_MAP, TINY_CARS).free_cells()
     statuses = set()
     for _ in range(6):
-        sc = scenario(TINY_MAP, random_cars(rng, free, 3))
+        while True:  # the loader refuses two cars that stay on a shared goal cell: draw again
+            try:
+                sc = scenario(TINY_MAP, random_cars(rng, free, 3))
+                break
+            except ScenarioError:
+                continue
         for opts, filt in ((PLAIN, None), ({"rules": "plain", "no_handover": True}, no_handover_filter)):
             want = brute_force(sc, filt)
             for expansion in ("joint", "od"):

@@ -27,6 +27,7 @@ class EnvOptions:
     body_clearance: float | None = BODY.body_clearance  # m, car to car (rules="body" only; None: off)
     obstacle_clearance: float | None = BODY.obstacle_clearance  # m, car to obstacle at the nominal poses
     move_clearance: float | None = BODY.move_clearance  # m, car swept along a move to obstacle (move check)
+    move_check: str = BODY.move_check  # the moves the move check covers: all, or reverse
 
     def __post_init__(self):
         if not isinstance(self.rules, Rules) and self.rules not in RULES:
@@ -40,7 +41,7 @@ class EnvOptions:
         if self.rules == "plain":
             return make_rules("plain")
         return make_rules("body", body_clearance=self.body_clearance, obstacle_clearance=self.obstacle_clearance,
-                          move_clearance=self.move_clearance)
+                          move_clearance=self.move_clearance, move_check=self.move_check)
 
     @classmethod
     def from_kwargs(cls, **kw: Any) -> EnvOptions:

@@ -11,7 +11,8 @@ tables follow, all exact (``cr_opt.geometry.polygon_distances``) and all linear 
   radius) of its back-cell centre, so ``R = floor((2 rho + clearance) / cell_size)`` cells (3 for the
   paper's car, 2.5 m cells and 0.3 m). ``8 * 8 * (2R + 1)^2`` entries whatever the map.
 - ``obstacle[pose]``: the distance from each pose's body to the nearest obstacle polygon.
-- ``swept[pose, action]``: the smallest distance to the obstacles of the body swept along the move, i.e.
+- ``swept[pose, action]`` (built only where the move check covers every move; :func:`swept_at` gives it
+  for a few poses): the smallest distance to the obstacles of the body swept along the move, i.e.
   along the piecewise Bezier interpolation between the two nominal poses that ``cr_opt`` starts from
   (``cr_opt.bezier.bezier_guess``), sampled so that no body corner (and so no body point: the motion is
   rigid) moves more than ``MOVE_SPACING`` between samples; a sampled distance overestimates the true one by
@@ -178,50 +179,80 @@ def body_tables(scenario: Scenario, body_clearance: float, obstacle_clearance: f
     return tables
 
 
+class _Grid:
+    """Free cells of the padded map and the pose ids over it."""
+
+    def __init__(self, scenario: Scenario):
+        self.W, self.H = scenario.width, scenario.height
+        self.free = np.zeros((self.W + 2, self.H + 2), dtype=bool)
+        self.free[1:-1, 1:-1] = ~np.array(scenario.wall_grid(), dtype=bool)
+        self.cells = np.argwhere(self.free) - 1  # [C, 2] free cells (x, y)
+
+    def cid(self, c: np.ndarray) -> np.ndarray:
+        return (c[..., 0] + 1) * (self.H + 2) + (c[..., 1] + 1)
+
+    def is_free(self, c: np.ndarray) -> np.ndarray:
+        ok = (c[..., 0] >= -1) & (c[..., 0] <= self.W) & (c[..., 1] >= -1) & (c[..., 1] <= self.H)
+        cc = np.clip(c + 1, 0, [self.W + 1, self.H + 1])
+        return ok & self.free[cc[..., 0], cc[..., 1]]
+
+
+def _swept_rows(scenario: Scenario, obs: _Obstacles, grid: _Grid, backs: np.ndarray, h: int, cut: float,
+                out: np.ndarray) -> None:
+    """Fill ``out[M, 7]`` with the swept distances of every move of the poses (backs [M, 2], heading h)
+    that stays on free cells (the others stay +inf)."""
+    from cr_torchrl.grid.rules import DIRS, N_ACTIONS, STOP, apply_action
+
+    for a in range(N_ACTIONS):
+        if a == STOP:
+            continue
+        f1, b1 = apply_action(backs + DIRS[h], backs, np.full(len(backs), a))
+        ok = grid.is_free(f1) & grid.is_free(b1)
+        if ok.any():
+            _, rel = _swept_samples(scenario, h, a)
+            out[ok, a] = obs.min_distance(rel, scenario.cell_size * backs[ok].astype(float), cut)
+
+
+def swept_at(scenario: Scenario, front: np.ndarray, back: np.ndarray, clearance: float) -> np.ndarray:
+    """[M, 7] swept-body distances of the moves from a few poses (cells [M, 2]; Stop: +inf), exact below
+    ``clearance + 1`` m: the move check where only some poses need it (a car's start pose)."""
+    from cr_torchrl.grid.rules import N_ACTIONS, heading_index
+
+    grid, obs = _Grid(scenario), _Obstacles(scenario)
+    front, back = np.asarray(front).reshape(-1, 2), np.asarray(back).reshape(-1, 2)
+    h = heading_index(front, back)
+    out = np.full((len(back), N_ACTIONS), np.inf)
+    for hh in np.unique(h):
+        rows = np.nonzero(h == hh)[0]
+        part = np.full((len(rows), N_ACTIONS), np.inf)
+        _swept_rows(scenario, obs, grid, back[rows], int(hh), float(clearance) + 1.0, part)
+        out[rows] = part
+    return out
+
+
 def _build(scenario: Scenario, body_clearance: float, obstacle_clearance: float, move_check: bool) -> BodyTables:
-    from cr_torchrl.grid.rules import N_ACTIONS, STOP, apply_action
+    from cr_torchrl.grid.rules import DIRS, N_ACTIONS, STOP
 
     W, H, L = scenario.width, scenario.height, scenario.cell_size
     R = reach(scenario, body_clearance)
     pair = _pair_table(scenario, R)
     cut = float(obstacle_clearance) + 1.0
-    free = np.zeros((W + 2, H + 2), dtype=bool)
-    free[1:-1, 1:-1] = ~np.array(scenario.wall_grid(), dtype=bool)
-    cells = np.argwhere(free) - 1  # [C, 2] free cells (x, y)
-
-    def cid(c: np.ndarray) -> np.ndarray:
-        return (c[..., 0] + 1) * (H + 2) + (c[..., 1] + 1)
-
-    def is_free(c: np.ndarray) -> np.ndarray:
-        ok = (c[..., 0] >= -1) & (c[..., 0] <= W) & (c[..., 1] >= -1) & (c[..., 1] <= H)
-        cc = np.clip(c + 1, 0, [W + 1, H + 1])
-        return ok & free[cc[..., 0], cc[..., 1]]
-
-    from cr_torchrl.grid.rules import DIRS
-
-    obs = _Obstacles(scenario)
+    grid, obs = _Grid(scenario), _Obstacles(scenario)
     ref = reference_poses(scenario)
     vp = scenario.vehicle
     n_pose = (W + 2) * (H + 2) * 8
     obstacle = np.full(n_pose, np.inf)
     swept = np.full((n_pose, N_ACTIONS), np.inf)
     for h in range(8):
-        backs = cells[is_free(cells + DIRS[h])]  # poses (b, h) with both cells free
+        backs = grid.cells[grid.is_free(grid.cells + DIRS[h])]  # poses (b, h) with both cells free
         if not len(backs):
             continue
-        pid = cid(backs) * 8 + h
+        pid = grid.cid(backs) * 8 + h
         body = body_polygons(vp, ref[h:h + 1, 0], ref[h:h + 1, 1], ref[h:h + 1, 2])  # [1, 4, 2]
         obstacle[pid] = obs.min_distance(body, L * backs.astype(float), cut)
         swept[pid, STOP] = obstacle[pid]
-        if not move_check:
-            continue
-        for a in range(N_ACTIONS):
-            if a == STOP:
-                continue
-            f1, b1 = apply_action(backs + DIRS[h], backs, np.full(len(backs), a))
-            ok = is_free(f1) & is_free(b1)
-            if not ok.any():
-                continue
-            _, rel = _swept_samples(scenario, h, a)
-            swept[pid[ok], a] = obs.min_distance(rel, L * backs[ok].astype(float), cut)
+        if move_check:
+            part = np.full((len(backs), N_ACTIONS), np.inf)
+            _swept_rows(scenario, obs, grid, backs, h, cut, part)
+            swept[pid, 1:] = part[:, 1:]
     return BodyTables(R=R, pair=pair, obstacle=obstacle, swept=swept, cut=cut)

@@ -28,10 +28,18 @@ car bodies need, each check a table lookup at step time (the tables, :mod:`cr_to
 once per scenario and cached). A car's body is ``VehicleParams.body_box`` at ``Scenario.nominal_pose``:
 
 - in step 1, a move whose new pose puts the body closer than ``obstacle_clearance`` (default 0.05 m) to
-  an obstacle polygon (the scenario's, or those derived from its walls), or whose body swept along the
-  move (the move check: the Bezier interpolation ``cr_opt`` starts from, sampled every 0.1 m) comes closer
-  than ``move_clearance`` to one, is refused like a move into a wall: it is not made and the car
-  gets ``r_c``. It concerns the car alone, so it is the car's own fault whatever the others do.
+  an obstacle polygon (the scenario's, or those derived from its walls), or that fails the move check, is
+  refused like a move into a wall: it is not made and the car gets ``r_c``. It concerns the car alone, so
+  it is the car's own fault whatever the others do. The move check: the body swept along the move (the
+  Bezier interpolation ``cr_opt`` starts from, ``cr_opt.bezier.bezier_guess``, sampled so that no body
+  point moves more than 0.1 m between samples) must keep ``move_clearance`` from the obstacles. By
+  default it covers only a car's moves from its start pose (``move_check="start"``), at -0.5 m (the Bezier
+  is a proxy: it may cut 0.5 m into an obstacle). Measured on 13 lots (scripts/bench_move_check.py):
+  every car whose single-car OBCA stage failed at every step time started with a reversing turn out of
+  its slot whose Bezier cuts 1.38 m into the walls (cr_opt holds a car at its start pose exactly, at
+  rest); the same moves later in a plan, where cr_opt's squares leave the axles room, and first moves
+  that cut 0.09 m, were driven. On every move at +0.05 m the check left 12 of the 13 lots (parking_4v
+  among them) without a plan.
 - in step 2, two more kinds of collision, each marking (``r_c``, bounce-back) only the cars that moved:
   ``no_handover``, a car enters a cell that another car on the map held before the step (the entering
   car is marked, not the one that left), and ``body_clearance`` (default 0.3 m), two bodies on the map
@@ -72,24 +80,37 @@ DISTANCES = ("frobenius", "center")
 RULES = ("plain", "body")
 
 
+MOVE_CHECKS = ("all", "reverse", "start")
+
+
 @dataclass(frozen=True)
 class Rules:
     """The body checks on top of the plain grid rules (module doc). A clearance of ``None`` is off; a
-    number (metres, >= 0) is on, 0 meaning only that the bodies may not overlap. ``Rules()`` is ``plain``."""
+    number (metres, >= 0) is on, 0 meaning only that the bodies may not overlap. ``Rules()`` is ``plain``.
+
+    The move check measures the body along cr_opt's Bezier interpolation, which is a proxy path (the
+    optimiser moves off it), so ``move_clearance`` may be negative: a penetration of the proxy that is
+    tolerated. ``move_check`` says which moves it covers: ``all``, only the ``reverse`` ones, or only the
+    moves of a car from its ``start`` pose (where cr_opt holds it at the exact nominal pose, at rest; at
+    every later step its axles may stand anywhere in the shrunk cell squares)."""
 
     no_handover: bool = False
     body_clearance: float | None = None  # car to car, at the nominal poses
     obstacle_clearance: float | None = None  # car to obstacle, at the nominal poses
     move_clearance: float | None = None  # car swept along the move to obstacle (the move check)
+    move_check: str = "all"  # the moves the move check covers: all, reverse only, or from the start pose only
 
     def __post_init__(self):
         for name in ("body_clearance", "obstacle_clearance", "move_clearance"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
-                                      and math.isfinite(v) and v >= 0):
+            if v is None:
+                continue
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    and (v >= 0 or name == "move_clearance")):
                 raise ValueError(f"{name} must be a distance >= 0 in metres (or None: off), got {v!r}")
-            if v is not None:
-                object.__setattr__(self, name, float(v))
+            object.__setattr__(self, name, float(v))
+        if self.move_check not in MOVE_CHECKS:
+            raise ValueError(f"move_check: unknown value {self.move_check!r}; use one of {MOVE_CHECKS}")
         object.__setattr__(self, "no_handover", bool(self.no_handover))
 
     @property
@@ -109,16 +130,17 @@ class Rules:
 
     def to_dict(self) -> dict[str, Any]:
         return {"rules": self.name, "no_handover": self.no_handover, "body_clearance": self.body_clearance,
-                "obstacle_clearance": self.obstacle_clearance, "move_clearance": self.move_clearance}
+                "obstacle_clearance": self.obstacle_clearance, "move_clearance": self.move_clearance,
+                "move_check": self.move_check}
 
 
 PLAIN = Rules()
-BODY = Rules(no_handover=True, body_clearance=0.3, obstacle_clearance=0.05, move_clearance=None)
+BODY = Rules(no_handover=True, body_clearance=0.3, obstacle_clearance=0.05, move_clearance=-0.5, move_check="start")
 _UNSET: Any = object()
 
 
 def make_rules(rules: str | Rules = "plain", *, no_handover: bool | None = None, body_clearance: Any = _UNSET,
-               obstacle_clearance: Any = _UNSET, move_clearance: Any = _UNSET) -> Rules:
+               obstacle_clearance: Any = _UNSET, move_clearance: Any = _UNSET, move_check: str | None = None) -> Rules:
     """``rules`` (``"plain"``, ``"body"`` or a :class:`Rules`) with some checks set on their own: a keyword
     left out keeps the preset's value; for the clearances ``None`` switches that check off."""
     if isinstance(rules, str):
@@ -130,6 +152,8 @@ def make_rules(rules: str | Rules = "plain", *, no_handover: bool | None = None,
     kw: dict[str, Any] = {}
     if no_handover is not None:
         kw["no_handover"] = no_handover
+    if move_check is not None:
+        kw["move_check"] = move_check
     for name, v in (("body_clearance", body_clearance), ("obstacle_clearance", obstacle_clearance),
                     ("move_clearance", move_clearance)):
         if v is not _UNSET:
@@ -245,7 +269,7 @@ class GridCore:
         self.stay = np.array([v.on_arrival == "stay" for v in scenario.vehicles], dtype=bool)
         self._eye = np.eye(self.n, dtype=bool)
         self.tables = None
-        self._alone_ok = self._close = None
+        self._alone_ok = self._close = self._start_pid = None
         if self.rules.bodies:
             self._build_body_lookups()
 
@@ -254,8 +278,9 @@ class GridCore:
         from cr_torchrl.grid.body import body_tables
 
         r = self.rules
+        every_move = r.move_clearance is not None and r.move_check != "start"
         self.tables = t = body_tables(self.scenario, r.body_clearance or 0.0, max(r.obstacle_clearance or 0.0,
-                                      r.move_clearance or 0.0), r.move_clearance is not None)
+                                      r.move_clearance or 0.0), every_move)
         if r.body_clearance is not None:
             # close[hi * 8 + hj, code_j - code_i + off]: bodies too close, with code = x * M + y of the back
             # cell; M > 2 H makes the offset unique, and offsets beyond the pair table's reach are never close
@@ -287,9 +312,18 @@ class GridCore:
                 tid = np.where(inside, self._pose_id(np.clip(nf, -1, [self.W, self.H]),
                                                      np.clip(nb, -1, [self.W, self.H])), 0)
                 ok[:, a] = ~inside | (t.obstacle[tid] >= r.obstacle_clearance)
-            if r.move_clearance is not None:
+            if r.move_clearance is not None and r.move_check in ("all", "reverse") and (r.move_check == "all"
+                                                                                        or MOVE[a] < 0):
                 ok[:, a] &= t.swept[:, a] >= r.move_clearance
         self._alone_ok = ok
+        if r.move_clearance is not None and r.move_check == "start":  # per car, only at its start pose
+            from cr_torchrl.grid.body import swept_at
+
+            self._start_pid = self._pose_id(self.start_front, self.start_back)  # [n]
+            self._start_swept = swept_at(self.scenario, self.start_front, self.start_back,
+                                         max(r.move_clearance, r.obstacle_clearance or 0.0))  # [n, 7]
+            self._start_ok = self._start_swept >= r.move_clearance
+            self._start_ok[:, STOP] = True
 
     # -- helpers ---------------------------------------------------------------------------------------
     def _cid(self, cell: np.ndarray) -> np.ndarray:
@@ -357,11 +391,16 @@ class GridCore:
         return hit & moving[:, :, None] & present[:, None, :] & ~self._self(front.shape[1])
 
     def alone_refused(self, front: np.ndarray, back: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """[...]: the move of ``action`` from (front, back) breaks the obstacle rule or the move check
-        (off the map or into a wall is the wall rule's, not this)."""
+        """[B, n]: the move of ``action`` from (front, back) [B, n, 2] breaks the obstacle rule or the move
+        check (off the map or into a wall is the wall rule's, not this)."""
         if self._alone_ok is None:
             return np.zeros(np.shape(action), dtype=bool)
-        return ~self._alone_ok[self._pose_id(front, back), action]
+        pid = self._pose_id(front, back)
+        out = ~self._alone_ok[pid, action]
+        if self._start_pid is not None:  # the move check of move_check="start"
+            car = np.arange(self.n)
+            out |= (pid == self._start_pid) & ~self._start_ok[car, action]
+        return out
 
     def distance(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
         if self.rewards.metric == "frobenius":
@@ -479,12 +518,13 @@ class GridCore:
         if act[0, k] != STOP and (self.wall(raw_f[0, k]) or self.wall(raw_b[0, k])):
             return "drives into a wall or off the map"
         r, t = self.rules, self.tables
-        if act[0, k] != STOP and self.alone_refused(front[0, k], back[0, k], act[0, k]):
+        if act[0, k] != STOP and self.alone_refused(front, back, act)[0, k]:
             d = t.obstacle[self._pose_id(raw_f[0, k], raw_b[0, k])]
             if r.obstacle_clearance is not None and d < r.obstacle_clearance:
                 return (f"its body at the new pose would be {_gap(d)} an obstacle, below the obstacle "
                         f"clearance {r.obstacle_clearance:g} m")
-            d = t.swept[self._pose_id(front[0, k], back[0, k]), act[0, k]]
+            d = (self._start_swept[k, act[0, k]] if self._start_pid is not None
+                 else t.swept[self._pose_id(front[0, k], back[0, k]), act[0, k]])
             return (f"its body swept along the move comes {_gap(d)} an obstacle, below the move "
                     f"clearance {r.move_clearance:g} m (the move check)")
         nf, nb, moving, _ = self._moved(s, act)

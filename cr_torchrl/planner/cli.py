@@ -5,7 +5,8 @@
 
 Both use the grid core's rules (``cr_torchrl.grid.rules.Rules``). ``--rules body`` (the default when
 planning): no handover, 0.3 m between the car bodies at their nominal poses, 0.05 m from the bodies to the
-obstacles, and the move check (the body swept along each move keeps 0.05 m from the obstacles).
+obstacles, and the move check (the body swept along cr_opt's Bezier from a car's start pose cuts at most
+0.5 m into an obstacle; ``--move-check all --move-clearance 0.05`` applies it to every move).
 ``--rules plain`` (the default when checking): the paper's grid rules. ``--no-handover``/``--allow-handover``,
 ``--body-clearance``, ``--obstacle-clearance`` and ``--move-clearance`` (a distance in metres, or ``off``)
 set single checks on top of either, so ``--check FILE --no-handover --body-clearance 0.3
@@ -26,22 +27,22 @@ from pathlib import Path
 
 from cr_opt.scenario import ScenarioError, load_scenario
 from cr_opt.strategies import StrategiesError, load_strategies, write_strategies
-from cr_torchrl.grid.rules import RULES, Rules, make_rules
+from cr_torchrl.grid.rules import MOVE_CHECKS, RULES, Rules, make_rules
 
 PLAN_RULES = "body"
 CHECK_RULES = "plain"
 _CLEARANCES = ("body_clearance", "obstacle_clearance", "move_clearance")
 
 
-def _clearance(text: str) -> float | None:
-    """A clearance flag's value: metres >= 0, or ``off``; ValueError otherwise."""
+def _clearance(text: str, signed: bool = False) -> float | None:
+    """A clearance flag's value: metres >= 0 (any sign if ``signed``), or ``off``; ValueError otherwise."""
     if text.lower() in ("off", "none"):
         return None
     try:
         v = float(text)
     except ValueError:
         raise ValueError(f"expected a distance in metres or 'off', got {text!r}") from None
-    if not (v >= 0 and v != float("inf")):
+    if not ((v >= 0 or signed) and abs(v) != float("inf") and v == v):
         raise ValueError(f"must be a distance >= 0 in metres (or 'off'), got {text}")
     return v
 
@@ -72,8 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--obstacle-clearance", metavar="M", default=_UNSET,
                    help="... and this distance (m) from the obstacles, or 'off' (body rules: 0.05)")
     p.add_argument("--move-clearance", metavar="M", default=_UNSET,
-                   help="the move check: a car's body swept along each move keeps this distance (m) from the "
-                        "obstacles, or 'off' (body rules: 0.05)")
+                   help="the move check: a car's body swept along each move (cr_opt's Bezier, a proxy path) keeps "
+                        "this distance (m; negative: a tolerated penetration) from the obstacles, or 'off' "
+                        "(body rules: -0.5)")
+    p.add_argument("--move-check", choices=MOVE_CHECKS, default=None,
+                   help="the moves the move check covers: all, reverse, or those from a car's start pose (body "
+                        "rules: start)")
     p.add_argument("--budget", type=float, metavar="SECONDS", default=60.0, help="time budget (default 60)")
     p.add_argument("--nodes", type=int, metavar="N", default=2_000_000, help="node budget (default 2,000,000)")
     p.add_argument("--expansion", choices=("joint", "od"), default="joint",
@@ -85,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _rules(args, default: str) -> Rules:
     """The rules named by --rules (or the mode's default) with the single-check flags on top."""
     kw = {name: getattr(args, name) for name in _CLEARANCES if getattr(args, name) is not _UNSET}
-    return make_rules(args.rules or default, no_handover=args.no_handover, **kw)
+    return make_rules(args.rules or default, no_handover=args.no_handover, move_check=args.move_check, **kw)
 
 
 def _error(msg: str) -> int:
@@ -98,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in _CLEARANCES:
         if getattr(args, name) is not _UNSET:
             try:
-                setattr(args, name, _clearance(getattr(args, name)))
+                setattr(args, name, _clearance(getattr(args, name), signed=name == "move_clearance"))
             except ValueError as e:
                 return _error(f"--{name.replace('_', '-')}: {e}")
     if args.check:

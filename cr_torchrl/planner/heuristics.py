@@ -15,7 +15,6 @@ under them. Car-to-car clearance is the core's small translation-invariant table
 
 from __future__ import annotations
 
-import heapq
 from collections import deque
 from dataclasses import dataclass, replace
 
@@ -128,30 +127,3 @@ def _arrival_distance(legal: np.ndarray, target: np.ndarray, arrives: np.ndarray
                 queue.append(p)
     return dist
 
-
-def arrival_cost(moves: CarMoves, weight: np.ndarray) -> np.ndarray:
-    """Dijkstra backwards from the arriving moves: the least total ``weight[p, a]`` over the moves from each
-    pose until the car arrives (``moves.dist`` when every weight is 1)."""
-    P = moves.legal.shape[0]
-    preds: list[list[tuple[int, int]]] = [[] for _ in range(P)]
-    cost = np.full(P, UNREACHABLE, dtype=np.int64)
-    heap: list[tuple[int, int]] = []
-    for p, a in zip(*np.nonzero(moves.legal)):
-        if a == STOP:
-            continue
-        w = int(weight[p, a])
-        if moves.arrives[p, a]:
-            if w < cost[p]:
-                cost[p] = w
-                heapq.heappush(heap, (w, int(p)))
-        else:
-            preds[moves.target[p, a]].append((int(p), w))
-    while heap:
-        c, q = heapq.heappop(heap)
-        if c > cost[q]:
-            continue
-        for p, w in preds[q]:
-            if c + w < cost[p]:
-                cost[p] = c + w
-                heapq.heappush(heap, (c + w, p))
-    return cost

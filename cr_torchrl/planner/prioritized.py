@@ -164,5 +164,5 @@ def _verify(js, path, plans):
         pose = js.table.index(st.front[0], st.back[0])
         if not (np.where(st.done[0], js.P, pose) == path[t + 1]).all():
             return None
-        cost += STEP_COST + int((res.active & (act != STOP)).sum()) + int(js.penalty[path[t], act[0]].sum())
+        cost += STEP_COST + int((res.active & (act != STOP)).sum())
     return cost

@@ -10,9 +10,9 @@ measured about as fast on parking_4v; see scripts/bench_plan.py).
 
 The rules are the core's (:class:`~cr_torchrl.grid.rules.Rules`): ``rules="body"`` by default (no
 handover, 0.3 m between the car bodies at their nominal poses, 0.05 m from the bodies to the obstacles,
-and the move check), ``rules="plain"`` for the paper's grid rules; single checks can be set on their own
-(``plan(..., obstacle_clearance=0.3)``). A move the rules refuse is a collision, so it is never part of a
-plan, and there is no second copy of any rule here.
+and the move check on the moves from the start poses), ``rules="plain"`` for the paper's grid rules;
+single checks can be set on their own (``plan(..., obstacle_clearance=0.3)``). A move the rules refuse is
+a collision, so it is never part of a plan, and there is no second copy of any rule here.
 
 On parking_4v the plain optimum is 7 steps, and so it stays under the body rules. 0.3 m to the obstacles
 as well would cost 3 steps (makespan 10), because a car turning diagonally into or out of a slot stands
@@ -43,7 +43,7 @@ import numpy as np
 from cr_opt.scenario import Pose2, Scenario, load_scenario
 from cr_opt.strategies import Strategies
 from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridCore, GridState, Rules, make_rules
-from cr_torchrl.planner.heuristics import STEP_COST, UNREACHABLE, arrival_cost, car_moves, pose_table
+from cr_torchrl.planner.heuristics import STEP_COST, UNREACHABLE, car_moves, pose_table
 from cr_torchrl.planner.prioritized import prioritized
 
 MAX_STORED = 5_000_000  # stored search nodes (~0.5 GB with the open list and the table): a memory budget
@@ -98,7 +98,7 @@ def git_commit() -> str | None:
 class JointSearch:
     """The joint state space of a scenario and its batched expansion through the grid core."""
 
-    def __init__(self, scenario: Scenario, rules: str | Rules = "body", move_cost: float = 0.0):
+    def __init__(self, scenario: Scenario, rules: str | Rules = "body"):
         self.scenario = scenario
         self.rules = make_rules(rules)
         self.core = GridCore(scenario, max_steps=np.iinfo(np.int32).max, rules=self.rules)
@@ -112,10 +112,6 @@ class JointSearch:
         self.start = np.array([self.table.index_of(v.start) for v in scenario.vehicles], dtype=np.int64)
         self.goal_pose = np.array([self.table.index_of(v.goal) for v in scenario.vehicles], dtype=np.int64)
         self._car = np.arange(n)
-        self.penalty = self._move_penalty(float(move_cost))  # [P + 1, 7] int64 extra cost per move
-        # the least moves + penalties to arrival, per car: the heuristic's second term
-        self.wdist = (self.dist if not self.penalty.any() else
-                      np.stack([np.append(arrival_cost(m, 1 + self.penalty[:-1]), 0) for m in self.moves]))
         # the joint search: 7^n joint actions per node, and int64 state keys
         bits = n * np.log2(P + 1)
         self.joint_ok = n <= MAX_CARS and bits <= 62
@@ -129,24 +125,6 @@ class JointSearch:
             self.radix = (P + 1) ** np.arange(n, dtype=np.int64)
             self.goal_key = int(P * self.radix.sum())
 
-    def _move_penalty(self, move_cost: float) -> np.ndarray:
-        """Extra cost of each move: ``ceil(move_cost * shortfall)``, the shortfall being how much closer than
-        the move clearance (or the obstacle clearance, when the move check is off) the body swept along the
-        move comes to the obstacles. It adds to the total moves, never to the makespan (< STEP_COST)."""
-        pen = np.zeros((self.P + 1, N_ACTIONS), np.int64)
-        if not move_cost > 0:
-            return pen
-        from cr_torchrl.grid.body import body_tables
-
-        r = self.rules
-        c = r.move_clearance if r.move_clearance is not None else (r.obstacle_clearance or 0.0)
-        t = body_tables(self.scenario, r.body_clearance or 0.0, max(c, r.obstacle_clearance or 0.0), True)
-        swept = t.swept[self.core._pose_id(self.table.front, self.table.back)]  # [P, 7]
-        short = np.where(np.isfinite(swept), np.maximum(0.0, c - swept), 0.0)
-        pen[:-1] = np.ceil(move_cost * short).astype(np.int64)
-        pen[:, STOP] = 0
-        return pen
-
     # -- codes ---------------------------------------------------------------------------------------
     def key(self, codes: np.ndarray) -> np.ndarray:
         return codes @ self.radix
@@ -156,7 +134,7 @@ class JointSearch:
 
     def heuristic(self, codes: np.ndarray) -> np.ndarray:
         d = self.dist[self._car, codes]  # [K, n]
-        return STEP_COST * d.max(-1) + self.wdist[self._car, codes].sum(-1)
+        return STEP_COST * d.max(-1) + d.sum(-1)
 
     def grid_state(self, codes: np.ndarray) -> GridState:
         """GridState [K, n] of a batch of codes (arrived cars on their goal, present only under stay)."""
@@ -174,8 +152,7 @@ class JointSearch:
 
     # -- expansion -----------------------------------------------------------------------------------
     def expand(self, codes: np.ndarray):
-        """All legal successors of a batch of nodes [K, n] -> (parent row, child codes, cost) arrays; the cost
-        of a step beyond STEP_COST: the cars that moved, plus their move penalties."""
+        """All legal successors of a batch of nodes [K, n] -> (parent row, child codes, moves) arrays."""
         mask = np.ones((len(codes), len(self.joint)), dtype=bool)
         for i in range(self.n):
             mask &= self.legal[i][codes[:, i]][:, self.joint[:, i]]
@@ -193,8 +170,7 @@ class JointSearch:
         moving = (res.active & (acts != STOP))[ok]
         new_pose = self.table.index(res.state.front[ok], res.state.back[ok])
         child = np.where(res.state.done[ok], self.P, new_pose)
-        extra = self.penalty[codes[rows[ok]], acts[ok]].sum(-1)
-        return rows[ok], child, moving.sum(-1) + extra
+        return rows[ok], child, moving.sum(-1)
 
     def legal_rows(self, codes: np.ndarray) -> np.ndarray:
         """[K]: the number of joint moves an expansion of each node steps through the core."""
@@ -226,7 +202,7 @@ class JointSearch:
                         for i in range(self.n)], -1)
         d_next = self.dist[self._car, tgt]
         span = np.where(assigned, d_next, np.maximum(d_now - 1, 0)).max(-1)
-        moves = np.where(assigned, self.wdist[self._car, tgt], self.wdist[self._car, codes]).sum(-1)
+        moves = np.where(assigned, d_next, d_now).sum(-1)
         partial = STEP_COST * span + moves
         return np.where(k == 0, self.heuristic(codes), partial)
 
@@ -246,8 +222,7 @@ class JointSearch:
         res = self.core.step(state, act)
         ok = ~((res.collided | res.bounced) & assigned).any(-1)
         moving = res.active & (act != STOP)
-        cost = (np.where(kk == 0, STEP_COST, 0) + moving[np.arange(len(rows)), kk]
-                + self.penalty[c[np.arange(len(rows)), kk], a])
+        cost = np.where(kk == 0, STEP_COST, 0) + moving[np.arange(len(rows)), kk]
         child, cacts, ck = c.copy(), np.where(assigned, new_acts, 0), kk + 1
         full = np.nonzero(ok & last)[0]
         if len(full):
@@ -393,7 +368,7 @@ def _strategies(js: JointSearch, path: list[np.ndarray], source: dict) -> Strate
 
 def plan(scenario: str | Path | dict | Scenario, *, rules: str | Rules = "body", time_budget_s: float = 60.0,
          node_budget: int = 2_000_000, batch: int = 64, greedy_share: float = 0.2, expansion: str = "joint",
-         move_cost: float = 0.0, progress: Callable[[dict], None] | None = None, **overrides: Any) -> PlanResult:
+         progress: Callable[[dict], None] | None = None, **overrides: Any) -> PlanResult:
     """Plan every car of ``scenario`` to its goal, minimising the makespan, then the total moves.
 
     ``rules``: ``"body"`` (default), ``"plain"`` or a :class:`~cr_torchrl.grid.rules.Rules`; ``overrides``
@@ -401,9 +376,7 @@ def plan(scenario: str | Path | dict | Scenario, *, rules: str | Rules = "body",
     ``move_clearance``; a clearance of None is off), as :func:`~cr_torchrl.grid.rules.make_rules` does.
     ``time_budget_s`` / ``node_budget`` (nodes expanded) bound the whole search. A weighted-A* pass with
     at most ``greedy_share`` of the budget first finds some plan; A* then proves (or improves) it. Returns
-    the best plan found, with ``status`` telling whether it is proven optimal. ``move_cost`` (per metre):
-    among plans of the least makespan, prefer moves whose swept body keeps clear of the obstacles (see
-    ``JointSearch._move_penalty``; 0: off). ``progress`` gets a dict
+    the best plan found, with ``status`` telling whether it is proven optimal. ``progress`` gets a dict
     about once a second (and one per car planned by the prioritised fallback, with a ``message``).
     """
     t0 = time.monotonic()
@@ -413,9 +386,7 @@ def plan(scenario: str | Path | dict | Scenario, *, rules: str | Rules = "body",
         raise ValueError(f"expansion must be 'joint' or 'od', got {expansion!r}")
     od = expansion == "od"
     options = {**the_rules.to_dict(), "time_budget_s": float(time_budget_s), "node_budget": int(node_budget)}
-    if move_cost:
-        options["move_cost"] = float(move_cost)
-    js = JointSearch(sc, rules=the_rules, move_cost=move_cost)
+    js = JointSearch(sc, rules=the_rules)
     if od and not js.od_ok:
         why = js.why_not_joint or "its keys overflow"
         raise ValueError(f"{sc.name}: expansion='od' is not possible here ({why}); use 'joint'")
@@ -426,8 +397,7 @@ def plan(scenario: str | Path | dict | Scenario, *, rules: str | Rules = "body",
         strat = None
         makespan = moves = None
         if path is not None:
-            makespan = cost // STEP_COST
-            moves = sum(int((a != b).sum()) for a, b in zip(path[:-1], path[1:]))
+            makespan, moves = cost // STEP_COST, cost % STEP_COST
             source = {"kind": "planner", "optimal": status == "optimal", "status": status,
                       "makespan": int(makespan), "total_moves": int(moves), "expanded": int(expanded),
                       "generated": int(generated), "seconds": round(seconds, 3), "options": options,

@@ -1,9 +1,0 @@
-# The PettingZoo ParallelEnv through torchrl's PettingZooWrapper; num_envs copies in a SerialEnv
-# (parallel: true for a ParallelEnv of worker processes, slower on 2 cores)
-backend: pettingzoo
-num_envs: 8
-parallel: false
-pixels_per_cell: 2
-max_steps: 500
-eval_max_steps: 500
-arrival: null
