@@ -83,6 +83,12 @@ class OptConfig:
     active_set: bool = True
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
     obca_retry: bool = True  # retry a car whose OBCA stage fails with the guided_retry steps it has not tried
+    dual_reg: float = 0.0  # weight of ||duals||^2 in the OCP objectives (unique OBCA duals)
+    soft_obca: float = 0.0  # > 0: the single-car OBCA stages' distance bounds are elastic, with this penalty
+    dual_norm_min: float = 0.0  # lower bound on ||A' lambda|| and ||s|| in the OCPs (see stages.obca._constrain)
+    step_check: float | None = 0.25  # m: a car failing its OBCA stage: a step whose body must cut deeper into an
+    # obstacle even alone at the slowest step time is named and the solve stops (None: no check)
+    sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
     active_set_rounds: int = 5
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
@@ -134,6 +140,9 @@ class OptConfig:
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
         pos_num("time_limit", allow_none=True)
+        pos_num("dual_reg", allow_zero=True)
+        pos_num("dual_norm_min", allow_zero=True)
+        pos_num("soft_obca", allow_zero=True)
         if self.shrink >= 1.25:
             raise OptConfigError("shrink", f"{self.shrink} leaves no square of a 2.5 m cell; use < 1.25")
         b = self.Ts_bounds
@@ -159,6 +168,8 @@ class OptConfig:
         flag("active_set")
         flag("joint_multipliers")
         flag("obca_retry")
+        flag("sequential")
+        pos_num("step_check", allow_zero=True, allow_none=True)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None) -> OptConfig:

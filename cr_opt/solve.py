@@ -43,6 +43,7 @@ from cr_opt.stages.obca import (
     static_selection,
 )
 from cr_opt.stages.single import bezier_states, build_guided, build_obca
+from cr_opt.stages.steps import check_steps
 from cr_opt.strategies import Strategies
 
 Progress = Callable[[str], None]
@@ -82,6 +83,14 @@ class _Stop(Exception):
         self.reason, self.stage = reason, stage
 
 
+class _Failed(Exception):
+    """The solve cannot succeed: ``stage`` failed for a reason named in the run's problems."""
+
+    def __init__(self, stage: str):
+        super().__init__(stage)
+        self.stage = stage
+
+
 class _Run:
     """The state of one solve: stage records, the progressive trajectories, the best result so far."""
 
@@ -90,8 +99,9 @@ class _Run:
         self.scenario = strategies.scenario
         self.records: list[StageRecord] = []
         self.progressive: dict[str, dict[int, CarTrajectory]] = {}
-        self.failed: list[str] = []
         self.best: tuple[str, dict[int, CarTrajectory], float | None] | None = None
+        self.problems: list[dict] = []
+        self.warnings: list[str] = []
         self.guides: dict[int, CarGuide] = {}
         for v in self.scenario.vehicles:
             try:
@@ -115,14 +125,14 @@ class _Run:
                           extra={"solve_seconds": sol.seconds, "build_seconds": sol.build_seconds,
                                  "variables": sol.size[0], "constraints": sol.size[1],
                                  "max_violation": sol.max_violation, **extra})
+        if sol.max_slack:
+            rec.extra["max_slack"] = sol.max_slack
         self.records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
         self.say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {rec.seconds:.2f} s "
                  f"(IPOPT {sol.seconds:.2f} s, {sol.size[0]} variables)")
         if sol.status == STOPPED:
             raise _Stop(self.budget.reason or "timeout", name)
-        if not sol.success and name not in self.failed:
-            self.failed.append(name)
 
 
 def solve(strategies: Strategies, config: OptConfig | None = None, progress: Progress | None = None,
@@ -140,13 +150,18 @@ def solve(strategies: Strategies, config: OptConfig | None = None, progress: Pro
     t0 = time.perf_counter()
     run = _Run(strategies, config, progress or (lambda _msg: None), budget)
     stopped: _Stop | None = None
+    failed: _Failed | None = None
     joint_ok = False
     with use_budget(budget):
         try:
             joint_ok = _stages(run)
         except _Stop as e:
             stopped = e
-    if stopped is not None:
+        except _Failed as e:
+            failed = e
+    if failed is not None:
+        status = f"failed:{failed.stage}"
+    elif stopped is not None:
         status = f"{stopped.reason}:{stopped.stage}"
         run.say(f"stage {stopped.stage}: stopped ({stopped.reason}) after {budget.elapsed():.1f} s")
     elif joint_ok:
@@ -176,14 +191,14 @@ def _stages(run: _Run) -> bool:
         progressive[name] = {}
         for i in ids:
             run.check(name)
-            sol = build(i, car_cfg[i]).solve()
+            sol = _clear(build(i, car_cfg[i]).solve(), config)
             record(name, sol, i, Ts=car_cfg[i].Ts_bar)
             tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
                      and f * config.Ts_bar > car_cfg[i].Ts_bar + 1e-9]  # only steps longer than the car's now
             for factor in tries if not sol.success else ():
                 run.check(name)
                 cfg = replace(config, Ts_bar=config.Ts_bar * factor)
-                sol2 = build(i, cfg).solve()
+                sol2 = _clear(build(i, cfg).solve(), config)
                 record(name, sol2, i, Ts=cfg.Ts_bar, retry=True)
                 if sol2.success or factor == tries[-1]:
                     sol, car_cfg[i] = sol2, cfg
@@ -198,11 +213,13 @@ def _stages(run: _Run) -> bool:
         return max(c.Ts_bar for c in car_cfg.values())
 
     # 2. strategy-guided, per car, fixed Ts (retried with longer steps where it fails)
-    Zg, Ug, _, ok = single_stage(
+    Zg, Ug, gsols, ok = single_stage(
         "guided", lambda i, cfg: build_guided(scenario, guides[i], cfg, bezier_states(scenario, guides[i], cfg)),
         config.guided_retry)
     if ok:
         run.best = ("guided", progressive["guided"], stage_Ts())
+    _blame_steps(run, [i for i in ids if not gsols[i].success], "guided", obstacles=False,
+                 Z=Zg, Ts={i: car_cfg[i].Ts_bar for i in ids})
 
     # 3. H-OBCA duals against the static obstacles
     static_pts: dict[int, Points] = {}
@@ -223,6 +240,8 @@ def _stages(run: _Run) -> bool:
     Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None)
     if ok:
         run.best = ("obca", progressive["obca"], stage_Ts())
+    _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
+                 Z=Zo, Ts={i: car_cfg[i].Ts_bar for i in ids})
     for i in ids:
         static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
@@ -232,30 +251,44 @@ def _stages(run: _Run) -> bool:
                 static_pts[i] = {**static_pts[i], **add}
                 static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
 
+    # 4b. the common step time, and (sequential) each car in turn kept clear of the cars solved before it:
+    # the joint stage then starts from trajectories that are collision-free between the cars too
+    Ts0 = stage_Ts()
+    Zc, Uc = {}, {}
+    for i in ids:  # the same path in element units, driven at the common step time
+        Zc[i], Uc[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
+    seq_sols: dict[int, Solution] = {}
+    if config.sequential and len(ids) > 1:
+        if _sequential(run, Zc, Uc, Ts0, static_pts, static_duals, seq_sols):
+            run.best = ("seq", progressive["seq"], Ts0)
+        for i in ids if config.obstacle_margin is not None else ():
+            more = static_selection(scenario, Zc[i], config.degree, config.obstacle_margin)
+            add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
+            if add:
+                static_pts[i] = {**static_pts[i], **add}
+                static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
+
     # 5. car-car duals (and blocks between the columns wherever a warm start is tight)
     run.check("joint_dual")
-    pair_pts = pair_selection(scenario, guides, Zo, config)
+    pair_pts = pair_selection(scenario, guides, Zc, config)
     if config.tight_margin > 0:
-        tight_static, tight_pairs = tight_points(scenario, guides, Zo, config, static_pts, pair_pts, tag=2)
+        tight_static, tight_pairs = tight_points(scenario, guides, Zc, config, static_pts, pair_pts, tag=2)
         pair_pts = {**pair_pts, **tight_pairs}
         for i, add in tight_static.items():
             static_pts[i] = {**static_pts[i], **add}
-            static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
-    pair_duals = _pair_ws(run, Zo, pair_pts)
+            static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
+    pair_duals = _pair_ws(run, Zc, pair_pts)
 
     # 6. joint, with the exact check and re-solve; later rounds add blocks and start from the last round's
     # primal-dual solution
-    Ts0 = stage_Ts()
-    Zj, Uj = {}, {}
-    for i in ids:  # the same path in element units, driven at the joint stage's initial Ts
-        Zj[i], Uj[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
-    init = JointInit(Zj, Uj, static_duals, pair_duals, Ts0)
+    init = JointInit(Zc, Uc, static_duals, pair_duals, Ts0)
     joint_ok = False
     warm = None
     for rnd in range(config.active_set_rounds + 1):
         run.check("joint")
-        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm,
-                           list(sols.values()) if rnd == 0 and config.joint_multipliers else None)
+        # round 0 may start from each car's last single-car multipliers (its sequential or OBCA solve)
+        mult = [seq_sols.get(i, sols[i]) for i in ids] if rnd == 0 and config.joint_multipliers else None
+        prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm, mult)
         sol = prob.solve()
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())
@@ -295,6 +328,75 @@ def _stages(run: _Run) -> bool:
     return joint_ok
 
 
+SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
+
+
+def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static_duals: dict,
+                sols: dict) -> bool:
+    """Each car in turn (id order), at the step time Ts, re-solved against the obstacles and the cars
+    before it, wherever its trajectory comes within pair_margin of theirs (updates Z, U, and ``sols`` with
+    the successful solves). True when every car ended collision-free with the cars before it."""
+    scenario, config, guides = run.scenario, run.config, run.guides
+    cfg = replace(config, Ts_bar=Ts)
+    h = Ts / config.elements_per_step
+    run.progressive["seq"] = {}
+    done: list[int] = []
+    ok = True
+    for i in run.ids:
+        sub = {j: guides[j] for j in [*done, i]}
+        pts = {k: us for k, us in pair_selection(scenario, sub, Z, config).items() if i in k[:2] and us}
+        if pts:
+            run.check("seq")
+            duals = _pair_ws(run, Z, pts, name="seq_dual")
+            sol = _clear(build_obca(scenario, guides[i], cfg, Z[i], U[i], static_pts[i], static_duals[i],
+                                    others={j: Z[j] for j in done}, pair_points=pts, pair_duals=duals).solve(), config)
+            run.record("seq", sol, i, Ts=Ts, pair_points=sum(map(len, pts.values())))
+            if sol.success:
+                Z[i], U[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
+                sols[i] = sol
+            ok &= sol.success
+        run.progressive["seq"][i] = resample(i, Z[i], U[i], h, config)
+        done.append(i)
+    return ok
+
+
+NOT_CLEAR = "Not_Clear"  # an elastic OBCA solve that converged with slack left: no clear path at this Ts
+
+
+def _clear(sol: Solution, config: OptConfig) -> Solution:
+    """An elastic solve (``soft_obca``) counts as a success only where its slacks are (almost) zero."""
+    slk = [np.max(v) for k, v in sol.values.items() if "slk" in k and v.size]
+    sol.max_slack = float(max(slk)) if slk else 0.0
+    if sol.success and sol.max_slack > config.clearance_margin / 2:
+        sol.status, sol.success = NOT_CLEAR, False
+    return sol
+
+
+def _blame_steps(run: _Run, cars: list[int], stage: str, obstacles: bool, Z: dict, Ts: dict) -> None:
+    """For each car that failed ``stage`` at every step time: drive each of its steps alone, as slowly as
+    allowed (``cr_opt.stages.steps``). A step that cannot be driven even so is named in the problems and the
+    solve stops here (no later stage can succeed); where every step is drivable alone, the solve goes on."""
+    if run.config.step_check is None:
+        return
+    for i in cars:
+        run.check(f"{stage}_steps")
+        states = run.strategies.states[i]
+        verdicts = check_steps(run.scenario, run.guides[i], states, run.config, obstacles, Z=Z[i], Ts=Ts[i],
+                               on_solve=lambda sol, k, i=i: run.record(f"{stage}_steps", sol, i, step=k))
+        bad = [v for v in verdicts if v.drivable is False]
+        for v in bad:
+            run.problems.append(v.to_dict())
+            run.say(f"problem: car {v.car}, step {v.step}: {v.reason}")
+        for v in verdicts:
+            if v.drivable is None:
+                run.warnings.append(f"car {v.car}, step {v.step}: {v.reason}")
+                run.say(f"warning: car {v.car}, step {v.step}: {v.reason}")
+        if not bad:
+            run.say(f"stage {stage} car {i}: no step found that cannot be driven alone; the solve goes on")
+    if run.problems:
+        raise _Failed(stage)
+
+
 def _finite_car(tr: CarTrajectory) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(getattr(tr, k), float)))) for k in ("t",) + SIGNALS)
 
@@ -303,7 +405,7 @@ def _finish(run: _Run, status: str, wall: float) -> OptResult:
     stage, trajectories, Ts = run.best if run.best is not None else (None, {}, None)
     result = OptResult(scenario=run.scenario, strategies=run.strategies, status=status, Ts=Ts, dt=run.config.dt,
                        stages=run.records, trajectories=dict(trajectories), progressive=run.progressive,
-                       stage=stage, wall_seconds=wall)
+                       stage=stage, wall_seconds=wall, problems=list(run.problems), warnings=list(run.warnings))
     finish(result, run.config)
     run.say(f"result: {result.status} (trajectories from stage {stage}, Ts = "
             f"{'n/a' if Ts is None else f'{Ts:.3f} s'}), {wall:.1f} s")
@@ -385,12 +487,12 @@ def _static_ws(run: _Run, Z, points, i) -> StaticDuals | None:
     return static_duals_from(sol, "", points)
 
 
-def _pair_ws(run: _Run, Z, points) -> PairDuals | None:
+def _pair_ws(run: _Run, Z, points, name: str = "joint_dual") -> PairDuals | None:
     if not any(points.values()):
         return None
-    run.check("joint_dual")
+    run.check(name)
     sol = build_pair_dual(run.scenario, Z, points, run.config).solve()
-    run.record("joint_dual", sol, None, pair_points=sum(len(v) for v in points.values()))
+    run.record(name, sol, None, pair_points=sum(len(v) for v in points.values()))
     return pair_duals_from(sol, points)
 
 

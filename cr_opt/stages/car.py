@@ -44,9 +44,13 @@ def _intersect(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, f
     return lo, hi
 
 
-def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h, prefix: str) -> CarVars:
+def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h, prefix: str,
+            fixed_start: bool = True, final: bool = True) -> CarVars:
     """Collocated states and inputs of one car with its bounds, start, strategy-guided and final
-    constraints, and its running cost added to ``nlp.f``. ``h`` is the element length (number or symbol)."""
+    constraints, and its running cost added to ``nlp.f``. ``h`` is the element length (number or symbol).
+
+    ``fixed_start`` False: the start is only held to the squares of ``guide``'s first state, moving (a piece
+    of a strategy); ``final`` False: no final condition (the piece ends moving in its last squares)."""
     vp = scenario.vehicle
     d, E = config.degree, config.elements_per_step
     N = guide.K * E
@@ -57,15 +61,16 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
     lb[1], ub[1] = scenario.bounds["y"]
     lb[3], ub[3] = vp.v
     lb[4], ub[4] = vp.delta
-    lb[:, 0] = ub[:, 0] = guide.z0
-    for k in range(1, guide.K + 1):  # rear axle in the back square at t = k Ts
+    if fixed_start:
+        lb[:, 0] = ub[:, 0] = guide.z0
+    for k in range(0 if not fixed_start else 1, guide.K + 1):  # rear axle in the back square at t = k Ts
         c = k * E * d
         sq = guide.back[k]
         lb[0, c], ub[0, c] = _intersect((lb[0, c], ub[0, c]), (sq[0], sq[1]))
         lb[1, c], ub[1, c] = _intersect((lb[1, c], ub[1, c]), (sq[2], sq[3]))
     ulb = np.tile(np.array([vp.a[0], vp.omega[0]])[:, None], (1, N))
     uub = np.tile(np.array([vp.a[1], vp.omega[1]])[:, None], (1, N))
-    if N:
+    if N and final:
         box = guide.goal_back_cell if config.final == "paper" else guide.goal_back
         f = npts - 1
         if guide.arrived:
@@ -85,8 +90,9 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
     nlp.subject_to(dynamics_residuals(Z, U, h, fdyn, d), name=f"{prefix}dyn")
     wb = vp.wheelbase
     if guide.K:  # front axle in the front square at t = k Ts
-        cols = [k * E * d for k in range(1, guide.K + 1)]
-        sq = np.array(guide.front[1:])
+        k0 = 1 if fixed_start else 0
+        cols = [k * E * d for k in range(k0, guide.K + 1)]
+        sq = np.array(guide.front[k0:])
         nlp.subject_to(Z[0, cols] + wb * ca.cos(Z[2, cols]), sq[:, 0], sq[:, 1], name=f"{prefix}front_x")
         nlp.subject_to(Z[1, cols] + wb * ca.sin(Z[2, cols]), sq[:, 2], sq[:, 3], name=f"{prefix}front_y")
     if N:

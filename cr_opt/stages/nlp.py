@@ -182,6 +182,7 @@ class Solution:
     size: tuple[int, int] = (0, 0)
     lam_x: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by variable block
     lam_g: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by constraint block
+    max_slack: float = 0.0  # the largest elastic slack (soft OBCA), set by the caller that checks it
 
 
 @dataclass

@@ -189,8 +189,18 @@ def _init(init: Duals | None, key, us, suffix: str, default: float):
     return default
 
 
+def _dual_var(nlp: NLP, name: str, rows: int, cols: int, init, reg: float):
+    """A block of non-negative dual variables; ``reg`` > 0 adds reg * ||block||^2 to the objective, which makes the
+    duals of a slack block unique (without it they may grow along a flat direction, and IPOPT's Newton
+    steps degenerate)."""
+    v = nlp.var(name, rows, cols, 0.0, INF, init)
+    if reg > 0:
+        nlp.f = nlp.f + reg * ca.sumsqr(v)
+    return v
+
+
 def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Points, d_min: float | None,
-                    init: Duals | None = None) -> list:
+                    init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0) -> list:
     """Static OBCA blocks; ``at(us)`` gives the car's states (symbolic or numeric) at element coordinates.
     Intervals share lambda (hence the separating direction A' lambda) between their two ends, each end has
     its own mu. With ``d_min`` None the distance bounds are returned (for the warm start's objective)
@@ -206,28 +216,43 @@ def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Point
         poses = at(us)[:3, :]
         parts = []
         if ia:
-            lam = nlp.var(f"{nm}lamI", A.shape[0], len(ia), 0.0, INF, _init(init, key, us, "lamI", 0.05))
+            lam = _dual_var(nlp, f"{nm}lamI", A.shape[0], len(ia), _init(init, key, us, "lamI", 0.05), reg)
             for end, idx in (("A", ia), ("B", ib)):
-                mu = nlp.var(f"{nm}mu{end}", G.shape[0], len(idx), 0.0, INF, _init(init, key, us, f"mu{end}", 0.05))
+                mu = _dual_var(nlp, f"{nm}mu{end}", G.shape[0], len(idx), _init(init, key, us, f"mu{end}", 0.05), reg)
                 parts.append((end, static_block(A, b, G, g, poses[:, idx], lam, mu)))
         if single:
-            lam = nlp.var(f"{nm}lamS", A.shape[0], len(single), 0.0, INF, _init(init, key, us, "lamS", 0.05))
-            mu = nlp.var(f"{nm}muS", G.shape[0], len(single), 0.0, INF, _init(init, key, us, "muS", 0.05))
+            lam = _dual_var(nlp, f"{nm}lamS", A.shape[0], len(single), _init(init, key, us, "lamS", 0.05), reg)
+            mu = _dual_var(nlp, f"{nm}muS", G.shape[0], len(single), _init(init, key, us, "muS", 0.05), reg)
             parts.append(("S", static_block(A, b, G, g, poses[:, single], lam, mu)))
-        _constrain(nlp, nm, parts, d_min, dists)
+        _constrain(nlp, nm, parts, d_min, dists, norm_min, soft)
     return dists
 
 
-def _constrain(nlp: NLP, name: str, parts: list, d_min: float | None, dists: list) -> None:
-    """Add the (dist, eq, nrm) blocks of ``parts``: the equalities, the dual-norm bound (an interval's B end
-    shares its A end's direction, so it has none), and dist >= d_min, or collect dist when d_min is None
-    (the dual warm starts maximise it)."""
+def _constrain(nlp: NLP, name: str, parts: list, d_min: float | None, dists: list, norm_min: float = 0.0,
+               soft: float = 0.0) -> None:
+    """Add the (dist, eq, nrm) blocks of ``parts``: the equalities, the dual-norm bound norm_min <= ||.|| <= 1
+    (an interval's B end shares its A end's direction, so it has none), and dist >= d_min, or collect dist
+    when d_min is None (the dual warm starts maximise it).
+
+    Why a lower bound on the norm: where two bodies overlap, every distance bound is negative and is largest
+    at zero duals; duals near zero leave the constraint no gradient in the poses, and IPOPT stalls (tiny
+    steps, restoration). With the norm kept up, the bound is minus a penetration depth along a real
+    direction, whose gradient pushes the bodies apart. At a clear pose the bound only grows with the norm,
+    so the optimum is the same.
+
+    ``soft`` > 0 (elastic mode): dist + slack >= d_min with slack >= 0 and soft * slack in the objective, an
+    exact penalty: the problem is feasible from any start, and where no clear pose exists the slack says
+    by how much and where (the blocks' ``slk`` variables)."""
     for end, (dist, eq, nrm) in parts:
         nlp.subject_to(eq, name=f"{name}eq{end}")
         if end != "B":
-            nlp.subject_to(nrm, -INF, 1.0, name=f"{name}nrm{end}")
+            nlp.subject_to(nrm, norm_min ** 2, 1.0, name=f"{name}nrm{end}")
         if d_min is None:
             dists.append(ca.vec(dist))
+        elif soft > 0:
+            slack = nlp.var(f"{name}slk{end}", 1, dist.numel(), 0.0, INF, 0.0)
+            nlp.f = nlp.f + soft * ca.sum2(slack)
+            nlp.subject_to(ca.vec(dist) + ca.vec(slack), d_min, INF, name=f"{name}dist{end}")
         else:
             nlp.subject_to(dist, d_min, INF, name=f"{name}dist{end}")
 
@@ -254,7 +279,8 @@ def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, conf
     """Stage 3, H-OBCA: the trajectory Z fixed, maximise the sum of the distance bounds over the duals."""
     nlp = NLP("hobca_dual")
     Zd = ca.DM(Z)
-    dists = add_static_obca(nlp, "", lambda us: states_at(Zd, us, config.degree), scenario, points, None)
+    dists = add_static_obca(nlp, "", lambda us: states_at(Zd, us, config.degree), scenario, points, None,
+                            norm_min=config.dual_norm_min)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)
 
@@ -266,7 +292,7 @@ PairKey = tuple[int, int, int]  # (i, j, tag), i < j
 
 
 def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: float | None,
-                  init: Duals | None = None) -> list:
+                  init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0) -> list:
     """Car-car blocks. ``pose_at(i, us)`` gives car i's states at element coordinates us (symbolic or
     numeric), held at its final state after its horizon. Intervals share the hyperplane direction s between
     their two ends, each end has its own lambda_ij, lambda_ji."""
@@ -284,15 +310,15 @@ def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: 
         if ia:
             s = nlp.var(f"{key}sI", 2, len(ia), -1.0, 1.0, _init(init, pk, us, "sI", 0.0))
             for end, idx in (("A", ia), ("B", ib)):
-                lij = nlp.var(f"{key}lij{end}", m, len(idx), 0.0, INF, _init(init, pk, us, f"lij{end}", 0.05))
-                lji = nlp.var(f"{key}lji{end}", m, len(idx), 0.0, INF, _init(init, pk, us, f"lji{end}", 0.05))
+                lij = _dual_var(nlp, f"{key}lij{end}", m, len(idx), _init(init, pk, us, f"lij{end}", 0.05), reg)
+                lji = _dual_var(nlp, f"{key}lji{end}", m, len(idx), _init(init, pk, us, f"lji{end}", 0.05), reg)
                 parts.append((end, pair_block(G, g, zi[:, idx], zj[:, idx], lij, lji, s)))
         if single:
             s = nlp.var(f"{key}sS", 2, len(single), -1.0, 1.0, _init(init, pk, us, "sS", 0.0))
-            lij = nlp.var(f"{key}lijS", m, len(single), 0.0, INF, _init(init, pk, us, "lijS", 0.05))
-            lji = nlp.var(f"{key}ljiS", m, len(single), 0.0, INF, _init(init, pk, us, "ljiS", 0.05))
+            lij = _dual_var(nlp, f"{key}lijS", m, len(single), _init(init, pk, us, "lijS", 0.05), reg)
+            lji = _dual_var(nlp, f"{key}ljiS", m, len(single), _init(init, pk, us, "ljiS", 0.05), reg)
             parts.append(("S", pair_block(G, g, zi[:, single], zj[:, single], lij, lji, s)))
-        _constrain(nlp, key, parts, d_min, dists)
+        _constrain(nlp, key, parts, d_min, dists, norm_min, soft)
     return dists
 
 
@@ -305,6 +331,7 @@ def build_pair_dual_ws(scenario: Scenario, Zs: dict[int, np.ndarray], points: Po
     """Stage 5: every car's trajectory fixed, maximise the car-car distance bounds over the duals."""
     nlp = NLP("joint_dual")
     Zd = {i: ca.DM(Z) for i, Z in Zs.items()}
-    dists = add_pair_obca(nlp, lambda i, us: states_at(Zd[i], us, config.degree), points, scenario, None)
+    dists = add_pair_obca(nlp, lambda i, us: states_at(Zd[i], us, config.degree), points, scenario, None,
+                          norm_min=config.dual_norm_min)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)

@@ -6,6 +6,7 @@ solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; only th
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 
 from cr_opt.bezier import bezier_guess
@@ -15,7 +16,7 @@ from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario
 from cr_opt.stages.car import add_car, car_times
 from cr_opt.stages.nlp import NLP, Problem
-from cr_opt.stages.obca import StaticDuals, add_static_obca
+from cr_opt.stages.obca import PairDuals, Points, StaticDuals, add_pair_obca, add_static_obca
 
 
 def prefix(guide: CarGuide) -> str:
@@ -58,14 +59,26 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
 
 
 def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
-               points: dict[int, list[float]], duals: StaticDuals | None) -> Problem:
+               points: dict[int, list[float]], duals: StaticDuals | None, others: dict[int, np.ndarray] | None = None,
+               pair_points: Points | None = None, pair_duals: PairDuals | None = None) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
-    trajectory and the H-OBCA duals."""
+    trajectory and the H-OBCA duals. With ``others`` (car id -> its fixed state matrix at the same step
+    time) the car also keeps clear of those cars, at ``pair_points`` (keys (i, j, tag), one of i, j this
+    car): the sequential stage, where each car drives around the ones solved before it."""
     nlp = NLP(f"obca_{guide.id}")
     h = config.Ts_bar / config.elements_per_step
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
-    add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points,
-                    config.d_min + config.clearance_margin, duals)
+    d = config.d_min + config.clearance_margin
+    add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points, d, duals,
+                    config.dual_reg, config.dual_norm_min, config.soft_obca)
+    if others:
+        fixed = {j: ca.DM(Z) for j, Z in others.items()}
+
+        def pose_at(j: int, us):
+            return states_at(car.Z if j == guide.id else fixed[j], us, config.degree)
+
+        add_pair_obca(nlp, pose_at, pair_points or {}, scenario, d, pair_duals, config.dual_reg, config.dual_norm_min,
+                      config.soft_obca)
     prob = nlp.build(config)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, U0)

@@ -1,0 +1,141 @@
+"""Which grid step of a strategy no car body can drive: each step of one car alone, as slowly as allowed.
+
+A step k -> k+1 is a small OCP: one car, ``elements_per_step`` elements at the slowest step time
+(``Ts_bounds[1]``), from anywhere in the step's start squares (moving; the strategy's start is fixed for
+k = 0) to its end squares (at rest in the goal region for the last step), under the speed, steering and
+rate limits. Without obstacles it says whether the kinematics allow the step at all; with them, the
+distance bounds are elastic (``soft`` penalty) and the smallest slack says how close to an obstacle the
+body must come. Every other step of the strategy can only make a step harder, so a step that fails here
+cannot be driven in any solution: the solve stops early and names it, instead of spending minutes in the
+later stages.
+
+IPOPT's verdicts are local, both ways: a step reported drivable is not proven to be, and an elastic solve
+can settle in a path that cuts a little into a wall where another path would clear it (seen on a generated
+lot: 0.21 m from both starts tried, and the full problem then drove the step at Ts = 9.8 s). So a step is
+called undrivable only when the kinematics refuse it or the body must cut deeper than ``step_check``
+metres (0.25 by default) into an obstacle from every start tried; a shallower cut is reported as doubtful
+and the solve goes on.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cr_opt.collocation import states_at
+from cr_opt.config import OptConfig
+from cr_opt.guide import CarGuide
+from cr_opt.scenario import Pose2, Scenario
+from cr_opt.stages.car import add_car
+from cr_opt.stages.nlp import NLP, Problem, Solution
+from cr_opt.stages.obca import add_static_obca, static_selection
+from cr_opt.stages.single import bezier_states, guess_inputs, prefix
+
+SOFT = 100.0  # elastic penalty of the step problems (per metre of slack)
+INFEASIBLE = ("Infeasible_Problem_Detected",)  # IPOPT's (local) claim of no feasible point
+MOVES = {1: "forward", -1: "backward", 0: "stop"}
+
+
+@dataclass
+class StepVerdict:
+    car: int
+    step: int  # the transition step - 1 -> step (1-based, as in the strategies file)
+    drivable: bool | None  # None: the solver did not settle it (e.g. its iteration limit)
+    reason: str = ""
+    slack: float = 0.0  # how far (m) the body must come inside d_min of an obstacle
+
+    def to_dict(self) -> dict:
+        return {"car": self.car, "step": self.step, "reason": self.reason}
+
+
+def step_guide(guide: CarGuide, k: int) -> CarGuide:
+    """The piece of ``guide`` from state k to state k + 1."""
+    last = k + 1 == guide.K
+    return replace(guide, K=1, back=guide.back[k:k + 2], front=guide.front[k:k + 2],
+                   nominal=guide.nominal[k:k + 2], directions=guide.directions[k:k + 1],
+                   arrived=guide.arrived and last)
+
+
+def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, obstacles: bool,
+               Z0: np.ndarray | None = None) -> Problem:
+    """The OCP of step k -> k + 1 of one car alone at the slowest step time (see the module doc), from
+    ``Z0`` (the step's columns at that step time) or else the Bezier guess."""
+    cfg = replace(config, Ts_bar=config.Ts_bounds[1])
+    sub = step_guide(guide, k)
+    nlp = NLP(f"step_{guide.id}_{k + 1}")
+    h = cfg.Ts_bar / cfg.elements_per_step
+    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0, final=k + 1 == guide.K)
+    if Z0 is None:
+        Z0 = bezier_states(scenario, sub, cfg)
+    if obstacles and scenario.obstacles:
+        pts = static_selection(scenario, Z0, cfg.degree, max(cfg.obstacle_margin or 0.0, 1.0))
+        add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, cfg.degree), scenario, pts,
+                        cfg.d_min + cfg.clearance_margin, None, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT)
+    prob = nlp.build(cfg)
+    prob.set_initial(car.zname, Z0)
+    prob.set_initial(car.uname, guess_inputs(Z0, cfg, h))
+    return prob
+
+
+def _cells(p: Pose2) -> str:
+    return f"front {list(p.front)} back {list(p.back)}"
+
+
+def verdict(sol: Solution, scenario: Scenario, guide: CarGuide, states: list[Pose2], k: int,
+            config: OptConfig) -> StepVerdict:
+    slk = [float(np.max(v)) for name, v in sol.values.items() if "slk" in name and v.size]
+    slack = max(slk, default=0.0)
+    move = (f"{MOVES[guide.directions[k]]} from {_cells(states[k])} to {_cells(states[k + 1])}")
+    slow = f"even alone at the slowest step time ({config.Ts_bounds[1]:g} s)"
+    if sol.status in INFEASIBLE:  # the elastic obstacles are always satisfiable: the kinematics are at fault
+        return StepVerdict(guide.id, k + 1, False, f"{move}: cannot be driven {slow}: the speed, steering and "
+                           f"rate limits do not allow it inside the strategy's squares ({sol.status})", slack)
+    if not sol.success:
+        return StepVerdict(guide.id, k + 1, None, f"{move}: not settled ({sol.status})", slack)
+    if slack > config.clearance_margin / 2:
+        gap = config.d_min + config.clearance_margin - slack
+        worst = max(((float(np.max(v)), name) for name, v in sol.values.items() if "slk" in name and v.size),
+                    default=(0.0, ""))[1]
+        m = re.search(r"obs(\d+)_", worst)
+        where = ""
+        if m:
+            o = np.asarray(scenario.obstacles[int(m.group(1))])
+            where = (f" {m.group(1)} (x {o[:, 0].min():.1f}-{o[:, 0].max():.1f} m, y {o[:, 1].min():.1f}-"
+                     f"{o[:, 1].max():.1f} m)")
+        how = (f"cut {-gap:.2f} m into obstacle{where}" if gap < 0 else
+               f"come within {gap:.2f} m of obstacle{where}, below d_min {config.d_min:g} m")
+        if -gap > config.step_check:
+            return StepVerdict(guide.id, k + 1, False, f"{move}: cannot be driven {slow}: the body must {how}", slack)
+        return StepVerdict(guide.id, k + 1, None, f"{move}: doubtful: {slow} the solver's best path makes the body "
+                           f"{how}", slack)
+    return StepVerdict(guide.id, k + 1, True, slack=slack)
+
+
+def check_steps(scenario: Scenario, guide: CarGuide, states: list[Pose2], config: OptConfig, obstacles: bool,
+                Z: np.ndarray | None = None, Ts: float | None = None, on_solve=None) -> list[StepVerdict]:
+    """Every moving step of one car, alone; ``on_solve(sol, step)`` sees each solve (for the stage table).
+    A step found undrivable from the Bezier guess is tried again from the car's trajectory ``Z`` (state
+    matrix at step time ``Ts``) where one is given: IPOPT's verdict is local, and either start may find
+    the way."""
+    from cr_opt.solve import retimed  # the one retiming rule (solve imports this module)
+
+    E, d = config.elements_per_step, config.degree
+    out = []
+    for k in range(guide.K):
+        if guide.directions[k] == 0:
+            continue  # a stop is drivable: stand still
+        starts = [None]
+        if Z is not None and Ts is not None:
+            piece = Z[:, k * E * d:(k + 1) * E * d + 1]
+            starts.append(retimed(piece, np.zeros((2, E)), Ts / config.Ts_bounds[1])[0])
+        for Z0 in starts:
+            sol = build_step(scenario, guide, config, k, obstacles, Z0).solve()
+            if on_solve is not None:
+                on_solve(sol, k + 1)
+            v = verdict(sol, scenario, guide, states, k, config)
+            if v.drivable is not False:
+                break
+        out.append(v)
+    return out
