@@ -1,10 +1,12 @@
 """The time budget of a solve, and its interruption by SIGINT / SIGTERM.
 
-IPOPT gets the time that is left as its ``max_wall_time`` when each problem is built, so a solve ends at
-the deadline within one iteration. A signal sets the budget's flag; inside a solver call the handler also
-raises, which CasADi turns into an aborted IPOPT run (it checks Python's signals between iterations), so
-Ctrl-C stops a long joint solve at once instead of after it converges. Outside a solver call the flag is
-only read between stages: a handler never raises into code that is writing files.
+A signal sets the budget's flag; inside a solver call the handler also raises, which CasADi turns into
+an aborted IPOPT run (it checks Python's signals between iterations), so Ctrl-C stops a long joint solve at
+once instead of after it converges. Outside a solver call the flag is only read between stages: a handler
+never raises into code that is writing files. The deadline works the same way: :meth:`Budget.alarm` arms
+SIGALRM for it (main thread; elsewhere IPOPT's ``max_wall_time``, set when each problem is built, is the
+only limit), so a solve stops at its deadline within one IPOPT iteration, or, while a problem is being
+built, when the build returns.
 """
 
 from __future__ import annotations
@@ -52,6 +54,29 @@ class Budget:
         self.interrupted = self.interrupted or why
         if self._in_solver:
             raise SolverInterrupt(why)
+
+    @contextmanager
+    def alarm(self) -> Iterator[None]:
+        """SIGALRM at the deadline, which interrupts like a signal with the reason ``timeout``."""
+        if not math.isfinite(self.deadline):
+            yield
+            return
+        try:
+            old = signal.signal(signal.SIGALRM, lambda _n, _f: self._timeout())
+        except ValueError:  # not the main thread
+            yield
+            return
+        signal.setitimer(signal.ITIMER_REAL, max(self.remaining(), 1e-3))
+        try:
+            yield
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
+
+    def _timeout(self) -> None:
+        self.deadline = min(self.deadline, self._clock())  # reason is "timeout" from now on
+        if self._in_solver:
+            raise SolverInterrupt("timeout")
 
     @contextmanager
     def solver_call(self) -> Iterator[None]:

@@ -152,7 +152,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None, progress: Pro
     stopped: _Stop | None = None
     failed: _Failed | None = None
     joint_ok = False
-    with use_budget(budget):
+    with use_budget(budget), budget.alarm():
         try:
             joint_ok = _stages(run)
         except _Stop as e:
