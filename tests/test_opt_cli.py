@@ -412,7 +412,8 @@ def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path):
     tr = load_trajectories(out / "trajectories.json")
     assert tr.status.startswith("timeout:") and tr.vehicles and tr.verification is not None
     assert (out / "snapshots.png").exists() and "status   timeout:" in (out / "summary.txt").read_text()
-    assert wall < 30  # the solve itself is cut at 1.5 s; the rest is start-up, verification and figures
+    assert tr.extra["wall_seconds"] < 1.5 + 1.0  # the solve stops at its limit (within an IPOPT iteration)
+    assert wall < 90  # the rest is start-up, verification and figures (slow on a loaded machine)
 
 
 @pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
