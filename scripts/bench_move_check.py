@@ -52,7 +52,7 @@ def lot_files(args: list[str]) -> list[Path]:
 
 def swept_minima(strategies) -> dict[int, float]:
     """Per car: the smallest swept-body clearance (Bezier, to the obstacles) over the moves of its plan."""
-    core = GridCore(strategies.scenario, rules=make_rules("body", move_clearance=0.0))
+    core = GridCore(strategies.scenario, rules=make_rules("body", move_clearance=0.0, move_check="all"))
     out = {}
     for v in strategies.scenario.vehicles:
         seq, best = strategies.states[v.id], np.inf
