@@ -232,7 +232,12 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if args.on_arrival:
         from dataclasses import replace
 
-        strategies = replace(strategies, scenario=strategies.scenario.with_arrival(args.on_arrival))
+        from cr_opt.scenario import ScenarioError
+
+        try:
+            strategies = replace(strategies, scenario=strategies.scenario.with_arrival(args.on_arrival))
+        except ScenarioError as e:
+            raise UsageError(f"--on-arrival {args.on_arrival}: {e}") from None
     cars_all = [v.id for v in strategies.scenario.vehicles]
     cars = _pick_cars(args.car, cars_all)
     try:  # before any work: a folder that cannot take the results is an error now, not after the solve

@@ -17,9 +17,10 @@ import numpy as np
 
 from cr_opt.collocation import column_u, evaluate, states_at
 from cr_opt.config import OptConfig
+from cr_opt.geometry import body_polygons as body_vertices
+from cr_opt.geometry import polygon_distance
 from cr_opt.guide import CarGuide
-from cr_opt.polytopes import body_vertices, polygon_distance
-from cr_opt.scenario import Scenario
+from cr_opt.scenario import Scenario, present_until
 from cr_opt.stages.car import add_car
 from cr_opt.stages.nlp import NLP, Problem, Solution
 from cr_opt.stages.obca import (
@@ -42,15 +43,10 @@ def n_elements(Z: np.ndarray, degree: int) -> int:
 
 
 def pair_extent(gi: CarGuide, gj: CarGuide, Ni: int, Nj: int) -> int:
-    """The last element boundary (in elements) up to which both cars are present and one still moves."""
-    si, sj = gi.on_arrival == "stay", gj.on_arrival == "stay"
-    if si and sj:
-        return max(Ni, Nj)
-    if si:
-        return Nj
-    if sj:
-        return Ni
-    return min(Ni, Nj)
+    """The last element boundary (in elements) up to which both cars are on the map (the stay/leave rule)
+    and one still moves."""
+    last = max(Ni, Nj)
+    return min(present_until(gi.on_arrival, Ni, last), present_until(gj.on_arrival, Nj, last))
 
 
 def pair_candidates(guides: dict[int, CarGuide], Zs: dict[int, np.ndarray], degree: int) -> Points:

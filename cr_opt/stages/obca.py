@@ -22,7 +22,9 @@ import numpy as np
 
 from cr_opt.collocation import column_u, states_at
 from cr_opt.config import OptConfig
-from cr_opt.polytopes import body_hrep, body_vertices, hrep_from_vertices, polygon_distance
+from cr_opt.geometry import body_polygons as body_vertices
+from cr_opt.geometry import polygon_distance
+from cr_opt.polytopes import body_hrep, hrep_from_vertices
 from cr_opt.scenario import Scenario
 from cr_opt.stages.nlp import INF, NLP, Problem, Solution
 
