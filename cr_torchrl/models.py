@@ -60,7 +60,8 @@ class CellDecoder(nn.Module):
         self.n_out = self.n_colour + (self.n_colour - 2)  # car cells, then goal cells of each car colour
         self.marker = (0, 1) if self.ppc < 4 else (0, 0)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def classes_of(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, H / ppc, W / ppc]`` int64: the object class of every cell."""
         p, c = self.ppc, self.ppc // 2
         centre = x[:, :, c::p, c::p].to(torch.int64)
         mark = x[:, :, self.marker[0]::p, self.marker[1]::p]
@@ -68,8 +69,10 @@ class CellDecoder(nn.Module):
         pos = torch.searchsorted(self.codes, code).clamp(max=len(self.codes) - 1)
         cls = self.classes[pos]
         is_goal = (mark.sum(1) == 0) & (cls >= 2)
-        cls = torch.where(is_goal, cls + self.n_colour - 2, cls)
-        return nn.functional.one_hot(cls, self.n_out).permute(0, 3, 1, 2).float()
+        return torch.where(is_goal, cls + self.n_colour - 2, cls)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.one_hot(self.classes_of(x), self.n_out).permute(0, 3, 1, 2).float()
 
 
 class SharedCNN(nn.Module):
@@ -107,6 +110,11 @@ class SharedCNN(nn.Module):
         self.out = nn.Linear(d, n_actions)
         self.value = nn.Linear(d, 1) if dueling else None
         self.in_shape = tuple(in_shape)
+        first = self.features[0]
+        # a 1 x 1 conv on the decoder's one-hot classes is a lookup of its weight columns: the same function
+        # and parameters, without the one-hot tensor (it cost a third of the training time at 8-car colours)
+        self.lookup = (self.decoder is not None and first.kernel_size == (1, 1) and first.stride == (1, 1)
+                       and first.padding == (0, 0))
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         if self.decoder is not None:
@@ -115,8 +123,16 @@ class SharedCNN(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         lead = obs.shape[:-3]
-        x = self._prep(obs.reshape(-1, *obs.shape[-3:]))
-        h = self.head(self.features(x))
+        x = obs.reshape(-1, *obs.shape[-3:])
+        if self.lookup:
+            conv = self.features[0]
+            cls = self.decoder.classes_of(x)  # [B, h, w]
+            w = conv.weight[:, :, 0, 0]  # [C_out, classes]
+            y = nn.functional.embedding(cls, w.t()).permute(0, 3, 1, 2) + conv.bias.view(1, -1, 1, 1)
+            feat = self.features[1:](y)
+        else:
+            feat = self.features(self._prep(x))
+        h = self.head(feat)
         q = self.out(h)
         if self.value is not None:
             q = self.value(h) + q - q.mean(-1, keepdim=True)

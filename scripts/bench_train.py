@@ -10,11 +10,14 @@ is put next to the planner's optimum under the same rules.
     python scripts/bench_train.py --scenarios parking_1v parking_2v --seeds 0
     python scripts/bench_train.py --seeds 1 -- env=pettingzoo     # extra cr-train overrides after --
     python scripts/bench_train.py --compare-replay /tmp/cr_old    # TorchRL's replay vs an older checkout
-    python scripts/bench_train.py --suite lots/                   # every lot of a cr-lots suite (see --help)
+    python scripts/bench_train.py --suite lots/ --seeds 0          # every lot of a cr-lots folder (issue 11)
 
-Target (issue 12): parking_4v, seeds 0-4, mean best makespan <= 8 (optimum 7), every seed done within
-6 minutes on the project's 2-core CPU. Wall-clock is the whole cr-train process (start-up included); run it
-under the shared lock (``flock /tmp/cr_heavy.lock``), the machine is shared.
+Targets. Issue 12: parking_4v, seeds 0-4, mean best makespan <= 8 (optimum 7), every seed done within
+6 minutes on the project's 2-core CPU. Issue 11 (``--suite``, at least 6 generated lots of 3-4 cars plus
+parking_4v): every lot solved within 15 minutes, the rollout's makespan within 1.25x of the planner's
+optimum under the same rules on average, every rollout optimised by cr-opt and verified.
+Wall-clock is the whole cr-train process (start-up included); run it under the shared lock
+(``flock /tmp/cr_heavy.lock``), the machine is shared.
 """
 
 from __future__ import annotations
@@ -206,6 +209,74 @@ def compare_replay(old: Path, out: Path, scenario: str, frames: int, seeds: list
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------------------------
+# a suite of generated lots (cr-lots): train, roll out, optimise, verify
+# ------------------------------------------------------------------------------------------------------
+def optimise(strategies: Path, out: Path, timeout: float, opt_args: list[str]) -> dict[str, Any]:
+    """cr-opt solve on a rollout's strategies: its status, verification and wall-clock."""
+    t0 = time.time()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "cr_opt", "solve", str(strategies), "-o", str(out), "--overwrite",
+                               *opt_args], cwd=REPO, env=ENV, text=True, capture_output=True, timeout=timeout)
+        (out.parent / f"{out.name}.log").write_text(proc.stdout + proc.stderr)
+    except subprocess.TimeoutExpired:
+        return {"opt_status": "timeout", "verified": False, "opt_s": time.time() - t0}
+    traj = out / "trajectories.json"
+    if not traj.exists():
+        tail = (proc.stderr or proc.stdout).strip().splitlines()
+        return {"opt_status": f"no trajectories ({tail[-1] if tail else proc.returncode})", "verified": False,
+                "opt_s": time.time() - t0}
+    t = json.loads(traj.read_text())
+    return {"opt_status": t.get("status"), "verified": bool((t.get("verification") or {}).get("passed")),
+            "opt_s": time.time() - t0}
+
+
+def run_suite(folder: Path, out: Path, seed: int, timeout: float, planner_budget: float, opt_args: list[str],
+              baseline: str | None, extra: list[str]) -> tuple[str, bool]:
+    """Every lot of a cr-lots folder (and ``baseline`` first): the default preset trained from scratch,
+    its rollout against the planner's optimum under the same rules, then cr-opt and its verification."""
+    index_file = folder / "index.json"
+    if not index_file.exists():
+        raise SystemExit(f"bench_train: error: {index_file}: no such file (fix: give a folder written by cr-lots)")
+    index = json.loads(index_file.read_text())
+    lots = ([baseline] if baseline else []) + [str((folder / e["file"]).resolve()) for e in index["lots"]]
+    rows = []
+    for sc in lots:
+        row = run_one(sc, seed, out, timeout, extra)
+        row["cars"] = len(load_scenario_cars(sc))
+        row["optimum"], row["planner"] = optimum(sc, planner_budget, row.get("rules", "body"))
+        if row.get("strategies") and row.get("complete"):
+            row.update(optimise(Path(row["strategies"]), out / f"{row['scenario']}_opt", timeout, opt_args))
+        rows.append(row)
+        (out / "suite.json").write_text(json.dumps(rows, indent=1))
+    lines = [f"bench_train --suite {folder} (cr-lots seed {index.get('seed')}): default preset, seed {seed}; "
+             f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end",
+             "| lot | cars | solved | train wall-clock s | agent-steps | rollout makespan | optimum (same rules) | "
+             "ratio | cr-opt status | verified | cr-opt s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    ratios = []
+    for r in rows:
+        ratio = r["makespan"] / r["optimum"] if r.get("complete") and r.get("optimum") else None
+        if ratio is not None:
+            ratios.append(ratio)
+        lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {r['wall_s']:.0f} | "
+                     f"{fmt(r.get('agent_steps'), ',')} | {fmt(r.get('makespan'))} | {fmt(r['optimum'])} "
+                     f"({r['planner']}) | {fmt(ratio, '.2f')} | {r.get('opt_status', '-')} | "
+                     f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")
+    ok_time = all(r["wall_s"] <= 900 for r in rows)
+    ok = all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) and bool(ratios) \
+        and statistics.mean(ratios) <= 1.25
+    lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, every lot within 15 min: {ok_time}; "
+                 f"mean makespan ratio {fmt(statistics.mean(ratios) if ratios else None, '.3f')} (target <= 1.25); "
+                 f"{sum(bool(r.get('verified')) for r in rows)}/{len(rows)} optimised and verified")
+    return "\n".join(lines), ok
+
+
+def load_scenario_cars(scenario: str):
+    from cr_opt.scenario import load_scenario
+
+    return load_scenario(scenario).vehicles
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenarios", nargs="+", default=["parking_4v"], help="names or scenario YAML paths")
@@ -217,6 +288,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: TorchRL's replay (this checkout) vs OLD_CHECKOUT (e.g. a git worktree of the "
                          "commit before), alternating: frames/s and time to the first solve")
     ap.add_argument("--frames", type=int, default=32768, help="--compare-replay: frames of the throughput runs")
+    ap.add_argument("--suite", type=Path, default=None, metavar="LOTS_DIR",
+                    help="instead: every lot of a cr-lots folder (parking_4v first): train (first --seeds entry), "
+                         "cr-rollout, the planner's optimum under the same rules, cr-opt solve, verification")
+    ap.add_argument("--no-baseline", action="store_true", help="--suite: leave parking_4v out")
+    ap.add_argument("--opt", nargs="*", default=[], metavar="ARG", help="--suite: extra cr-opt solve arguments")
     ap.add_argument("extra", nargs="*", help="cr-train overrides (after --)")
     args = ap.parse_args(argv)
     out = args.out or REPO / "outputs" / "bench_train" / time.strftime("%Y-%m-%d_%H-%M-%S")
@@ -227,6 +303,13 @@ def main(argv: list[str] | None = None) -> int:
         print("\n" + table)
         (out / "replay.md").write_text(table + "\n")
         return 0
+    if args.suite:
+        table, ok = run_suite(args.suite, out, args.seeds[0], args.timeout, args.planner_budget, args.opt,
+                              None if args.no_baseline else "parking_4v", args.extra)
+        print("\n" + table)
+        (out / "suite.md").write_text(table + "\n")
+        print(f"\nwrote {out / 'suite.md'}")
+        return 0 if ok else 1
     rows = []
     for sc in args.scenarios:
         for seed in args.seeds:

@@ -42,3 +42,21 @@ def test_shared_cnn_any_leading_dims_and_policy_file(tmp_path):
     net2, data = load_policy_file(tmp_path / "p.pt")
     assert torch.allclose(net2(x), q) and data["model"]["ppc"] == 2
     assert isinstance(SharedCNN((3, 28, 28)), torch.nn.Module)
+
+
+def test_lookup_equals_the_one_hot_conv():
+    """With the decoder and a 1 x 1 first conv, the forward pass looks the conv's weights up by class: the
+    same function (and gradients) as the conv on the one-hot decoding."""
+    cfg = {"name": "small", "channels": [16, 32], "kernels": [1, 3], "strides": [1, 2], "paddings": [0, 1],
+           "hidden": [32], "dueling": False, "legal_actions": True, "decode_cells": True}
+    net = build_qnet(cfg, (3, 28, 28), ppc=2)
+    assert net.lookup
+    core, rend = build_core("parking_4v", EnvOptions(pixels_per_cell=2))
+    obs = torch.from_numpy(rend.render(core.reset(3)))  # [3, 4, 3, 28, 28]
+    fast = net(obs)
+    slow = net.head(net.features(net._prep(obs.reshape(-1, 3, 28, 28))))
+    slow = net.out(slow).reshape(3, 4, 7)
+    assert torch.allclose(fast, slow, atol=1e-6)
+    g1 = torch.autograd.grad(fast.sum(), net.features[0].weight)[0]
+    g2 = torch.autograd.grad(slow.sum(), net.features[0].weight)[0]
+    assert torch.allclose(g1, g2, atol=1e-5)
