@@ -19,7 +19,10 @@ class ParkingEnv(ParallelEnv):
 
     Agents are ``vehicle_<id>``. ``infos[agent]`` holds ``front`` and ``back`` as ``[x, y]`` and
     ``collision`` (whether the car was penalised for a collision in the step). A car that finishes leaves
-    ``agents``; actions sent for it afterwards are ignored.
+    ``agents``; actions sent for it afterwards are ignored. ``rules="plain"`` (default, the paper's grid
+    rules) or ``rules="body"`` (no handover, car bodies kept apart and clear of the obstacles, the move
+    check; ``body_clearance``, ``obstacle_clearance``, ``move_clearance``, ``move_check`` set them), see
+    :mod:`cr_torchrl.grid.rules`; up to 8 cars.
     """
 
     metadata = {"name": "cr_parking_v0", "render_modes": ["rgb_array", "human"], "render_fps": 4,
