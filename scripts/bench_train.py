@@ -157,6 +157,59 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
 # ------------------------------------------------------------------------------------------------------
 # TorchRL's replay buffer against an older checkout (the hand-written sampler), side by side
 # ------------------------------------------------------------------------------------------------------
+def sampler_micro(old: Path, size: int = 100_000, batch: int = 256, reps: int = 300) -> str:
+    """The replay component alone, in this process: fill a buffer of ``size`` car transitions (28 x 28
+    observations), then time ``reps`` x (sample ``batch`` + update their priorities) for the old
+    hand-written sampler over a uniform TorchRL buffer and for TorchRL's prioritized buffer, alternating."""
+    import ast
+
+    import torch
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+
+    from cr_torchrl.train import make_replay_buffer
+
+    # the old sampler class alone (its module imports the old config, which this checkout does not have)
+    tree = ast.parse((old / "cr_torchrl" / "train.py").read_text())
+    node = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Priorities")
+    ns: dict[str, Any] = {"torch": torch, "TensorDict": TensorDict, "Any": Any}
+    exec(compile(ast.Module(body=[node], type_ignores=[]), "old_train.Priorities", "exec"), ns)
+    Priorities = ns["Priorities"]
+    torch.manual_seed(0)
+    n = size
+    data = TensorDict({"agents": {"observation": torch.randint(0, 255, (n, 3, 28, 28), dtype=torch.uint8),
+                                  "action": torch.randint(0, 7, (n,))},
+                       "next": {"agents": {"observation": torch.randint(0, 255, (n, 3, 28, 28), dtype=torch.uint8),
+                                           "reward": torch.randn(n, 1)}}}, batch_size=[n])
+    cfg = OmegaConf.create({"buffer": {"size": size, "batch_size": batch, "storage": "tensor", "prioritized": True,
+                                       "alpha": 0.6, "beta": 0.4}})
+    new_rb = make_replay_buffer(cfg, Path("/tmp"), 0)
+    new_rb.extend(data)
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.data.replay_buffers import RandomSampler
+
+    old_rb = TensorDictReplayBuffer(storage=LazyTensorStorage(size), sampler=RandomSampler(), batch_size=batch)
+    idx = old_rb.extend(data)
+    per = Priorities(size, 0.6, 0.4)
+    per.add(idx)
+    times: dict[str, list[float]] = {"old": [], "new": []}
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            smp = per.sample(old_rb, batch)
+            per.update(smp.get("index"), torch.rand(batch))
+        times["old"].append((time.perf_counter() - t0) / reps * 1e3)
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            smp = new_rb.sample()
+            smp.set("priority", torch.rand(batch))
+            new_rb.update_tensordict_priority(smp)
+        times["new"].append((time.perf_counter() - t0) / reps * 1e3)
+    o, nw = statistics.median(times["old"]), statistics.median(times["new"])
+    return (f"sample {batch} + priority update, buffer of {size:,} (median of 3 x {reps}): hand-written sampler "
+            f"{o:.2f} ms, TorchRL TensorDictPrioritizedReplayBuffer {nw:.2f} ms ({nw / o:.2f}x)")
+
+
 def compare_replay(old: Path, out: Path, scenario: str, frames: int, seeds: list[int], timeout: float,
                    extra: list[str]) -> str:
     """Alternating old/new in one run: throughput over a fixed frame budget (no early stop), then the time
@@ -164,8 +217,8 @@ def compare_replay(old: Path, out: Path, scenario: str, frames: int, seeds: list
     def versions():
         return (("old", old, ["train.stop_on_solve=false", "train.checkpoint_interval=0"],
                  ["train.stop_on_solve=true", "train.checkpoint_interval=0"]),
-                ("new", REPO, ["train.stop=budget", "train.checkpoint_minutes=0"],
-                 ["train.stop=first_solve", "train.checkpoint_minutes=0"]))
+                ("new", REPO, ["train.stop=budget", "train.checkpoint_minutes=0", "env.rules=plain"],
+                 ["train.stop=first_solve", "train.checkpoint_minutes=0", "env.rules=plain"]))  # the old rules
 
     rows = []
     for rep in range(2):
@@ -190,8 +243,10 @@ def compare_replay(old: Path, out: Path, scenario: str, frames: int, seeds: list
             rows.append(("solve", name, seed, solved, res.get("frames"), res.get("wall_s"), wall, at.get("makespan")))
             print(f"time to solve {name} seed {seed}: solved={solved} frames={res.get('frames')} "
                   f"train-loop {fmt(res.get('wall_s'), '.0f')} s, process {wall:.0f} s", flush=True)
+    micro = sampler_micro(old)
+    print(micro, flush=True)
     lines = [f"replay: TorchRL TensorDictPrioritizedReplayBuffer (new, {REPO}) vs the hand-written sampler (old, "
-             f"{old}); {scenario}, default preset, runs alternating in one process sequence", "",
+             f"{old}); {scenario}, default preset, runs alternating in one process sequence", "", micro, "",
              f"| version | run | env frames/s ({frames:,} frames, no early stop) | updates | train-loop s |",
              "|---|---|---|---|---|"]
     for r in rows:

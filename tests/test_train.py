@@ -402,6 +402,12 @@ def test_learns_parking_1v_and_keeps_the_best(tmp_path):
     assert rollout_main([str(tmp_path), "-o", str(tmp_path / "s.json")]) == 0
     st = load_strategies(tmp_path / "s.json")
     assert st.complete and st.makespan == best["makespan"] and st.source["kind"] == "dqn"
+    # trained under the body rules (the default): the rollout passes cr-plan's strict replay check
+    assert res["rules"] == "body" and st.source["rules"]["rules"] == "body"
+    chk = subprocess.run([sys.executable, "-m", "cr_torchrl.planner.cli", "--check", str(tmp_path / "s.json"),
+                          "--no-handover", "--body-clearance", "0.3", "--obstacle-clearance", "0.05"], cwd=REPO,
+                         env=ENV, capture_output=True, text=True)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
     scalars, _ = _tb(tmp_path)
     bm = scalars["eval/best_makespan"]
     assert bm and bm[-1].value == best["makespan"] and all(a.value >= b.value for a, b in zip(bm, bm[1:]))
