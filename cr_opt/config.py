@@ -85,7 +85,8 @@ class OptConfig:
     obca_retry: bool = True  # retry a car whose OBCA stage fails with the guided_retry steps it has not tried
     dual_reg: float = 0.0  # weight of ||duals||^2 in the OCP objectives (unique OBCA duals)
     soft_obca: float = 0.0  # > 0: the single-car OBCA stages' distance bounds are elastic, with this penalty
-    dual_norm_min: float = 0.0  # lower bound on ||A' lambda|| and ||s|| in the OCPs (see stages.obca._constrain)
+    soft_joint: float = 0.0  # > 0: the joint stage's distance bounds are elastic, with this penalty
+    dual_norm_min: float = 0.9  # lower bound on ||A' lambda|| and ||s|| in the OCPs (see stages.obca._constrain)
     step_check: float | None = 0.25  # m: a car failing its OBCA stage: a step whose body must cut deeper into an
     # obstacle even alone at the slowest step time is named and the solve stops (None: no check)
     sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
@@ -142,7 +143,10 @@ class OptConfig:
         pos_num("time_limit", allow_none=True)
         pos_num("dual_reg", allow_zero=True)
         pos_num("dual_norm_min", allow_zero=True)
+        if self.dual_norm_min >= 1:
+            raise OptConfigError("dual_norm_min", f"{self.dual_norm_min} leaves no room below the norm bound 1; use < 1")
         pos_num("soft_obca", allow_zero=True)
+        pos_num("soft_joint", allow_zero=True)
         if self.shrink >= 1.25:
             raise OptConfigError("shrink", f"{self.shrink} leaves no square of a 2.5 m cell; use < 1.25")
         b = self.Ts_bounds

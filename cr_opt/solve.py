@@ -258,9 +258,15 @@ def _stages(run: _Run) -> bool:
     for i in ids:  # the same path in element units, driven at the common step time
         Zc[i], Uc[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
     seq_sols: dict[int, Solution] = {}
+    seq_clean = False
     if config.sequential and len(ids) > 1:
         if _sequential(run, Zc, Uc, Ts0, static_pts, static_duals, seq_sols):
-            run.best = ("seq", progressive["seq"], Ts0)
+            chk = dense_check(scenario, guides, Zc, Uc, Ts0, config, {}, {i: {} for i in ids}, tag=SEQ_TAG)
+            seq_clean = chk.clean
+            say(f"stage seq: every car clear of the cars before it; exact check {'clean' if seq_clean else 'not clean'}"
+                f" (clearance {chk.min_pair:.3f} m to cars, {chk.min_static:.3f} m to obstacles)")
+            if seq_clean:
+                run.best = ("seq", progressive["seq"], Ts0)
         for i in ids if config.obstacle_margin is not None else ():
             more = static_selection(scenario, Zc[i], config.degree, config.obstacle_margin)
             add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
@@ -325,10 +331,19 @@ def _stages(run: _Run) -> bool:
             pd = _join(pd, _pair_ws(run, Z, chk.new_pairs))
         init = JointInit(Z, U, sd, pd, Ts)
         warm = sol
+    if not joint_ok and seq_clean:  # the sequential trajectories are a solution too, at the common step time
+        run.best = ("seq", progressive["seq"], Ts0)
+        run.warnings.append(f"the joint stage did not converge ({sol.status}); the trajectories are the sequential "
+                            f"stage's, at the common step time Ts = {Ts0:.3f} s")
+        say(f"stage joint: {run.warnings[-1]}")
+        return True
     return joint_ok
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
+SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed
+# trajectories of the earlier cars leave no room, to the least overlap, which still helps the joint stage
+SEQ_MAX_ITER = 300
 
 
 def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static_duals: dict,
@@ -337,7 +352,7 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
     before it, wherever its trajectory comes within pair_margin of theirs (updates Z, U, and ``sols`` with
     the successful solves). True when every car ended collision-free with the cars before it."""
     scenario, config, guides = run.scenario, run.config, run.guides
-    cfg = replace(config, Ts_bar=Ts)
+    cfg = replace(config, Ts_bar=Ts, max_iter=min(config.max_iter, SEQ_MAX_ITER))
     h = Ts / config.elements_per_step
     run.progressive["seq"] = {}
     done: list[int] = []
@@ -349,9 +364,10 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
             run.check("seq")
             duals = _pair_ws(run, Z, pts, name="seq_dual")
             sol = _clear(build_obca(scenario, guides[i], cfg, Z[i], U[i], static_pts[i], static_duals[i],
-                                    others={j: Z[j] for j in done}, pair_points=pts, pair_duals=duals).solve(), config)
+                                    others={j: Z[j] for j in done}, pair_points=pts, pair_duals=duals,
+                                    pair_soft=SEQ_SOFT).solve(), config)
             run.record("seq", sol, i, Ts=Ts, pair_points=sum(map(len, pts.values())))
-            if sol.success:
+            if sol.success or sol.status == NOT_CLEAR:  # less overlap is a better start all the same
                 Z[i], U[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
                 sols[i] = sol
             ok &= sol.success

@@ -24,8 +24,9 @@ joint_multipliers: false   # start the joint stage from the OBCA multipliers too
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_check: 0.25          # m: a step that must cut deeper into an obstacle even alone and slowly is named, the solve stops (null: off)
 dual_reg: 0.0             # weight of ||duals||^2 in the OCP objectives
-dual_norm_min: 0.0        # lower bound on the OBCA dual norms in the OCPs (keeps gradients where bodies overlap)
+dual_norm_min: 0.9        # lower bound on the OBCA dual norms in the OCPs (keeps gradients where bodies overlap)
 soft_obca: 0.0            # > 0: elastic distance bounds in the single-car OBCA stages, with this penalty
+soft_joint: 0.0           # > 0: elastic distance bounds in the joint stage, with this penalty
 sequential: false         # before the joint stage, each car in turn keeps clear of the cars solved before it
 obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
 refine_points: 16        # uniform block points per element the exact check finds violated

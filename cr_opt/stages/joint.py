@@ -119,9 +119,10 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
         Zsym[i] = car.Z
         add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,
                         static_points[i], config.d_min + config.clearance_margin, init.static.get(i),
-                        config.dual_reg, config.dual_norm_min)
+                        config.dual_reg, config.dual_norm_min, config.soft_joint)
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
-                  config.d_min + config.clearance_margin, init.pairs, config.dual_reg, config.dual_norm_min)
+                  config.d_min + config.clearance_margin, init.pairs, config.dual_reg, config.dual_norm_min,
+                  config.soft_joint)
     prob = nlp.build(config, warm=warm is not None or bool(multipliers))
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])

@@ -60,11 +60,13 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
 
 def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
                points: dict[int, list[float]], duals: StaticDuals | None, others: dict[int, np.ndarray] | None = None,
-               pair_points: Points | None = None, pair_duals: PairDuals | None = None) -> Problem:
+               pair_points: Points | None = None, pair_duals: PairDuals | None = None,
+               pair_soft: float = 0.0) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
     trajectory and the H-OBCA duals. With ``others`` (car id -> its fixed state matrix at the same step
     time) the car also keeps clear of those cars, at ``pair_points`` (keys (i, j, tag), one of i, j this
-    car): the sequential stage, where each car drives around the ones solved before it."""
+    car): the sequential stage, where each car drives around the ones solved before it; ``pair_soft`` > 0
+    makes those car-car bounds elastic with that penalty."""
     nlp = NLP(f"obca_{guide.id}")
     h = config.Ts_bar / config.elements_per_step
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
@@ -78,7 +80,7 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
             return states_at(car.Z if j == guide.id else fixed[j], us, config.degree)
 
         add_pair_obca(nlp, pose_at, pair_points or {}, scenario, d, pair_duals, config.dual_reg, config.dual_norm_min,
-                      config.soft_obca)
+                      pair_soft)
     prob = nlp.build(config)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, U0)
