@@ -266,7 +266,7 @@ class GridCore:
         self.start_back = np.array([v.start.back for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
         self.goal_front = np.array([v.goal.front for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
         self.goal_back = np.array([v.goal.back for v in scenario.vehicles], dtype=np.int64).reshape(-1, 2)
-        self.stay = np.array([v.on_arrival == "stay" for v in scenario.vehicles], dtype=bool)
+        self.stay = np.array([v.stays for v in scenario.vehicles], dtype=bool)
         self._eye = np.eye(self.n, dtype=bool)
         self.tables = None
         self._alone_ok = self._close = self._start_pid = None
@@ -410,6 +410,10 @@ class GridCore:
         gmid = (self.goal_front + self.goal_back) / 2.0
         return np.sqrt(((mid - gmid) ** 2).sum(-1))
 
+    def present(self, done: np.ndarray) -> np.ndarray:
+        """[B, n]: the cars on the map, given which have arrived (the stay/leave rule of the scenario)."""
+        return ~done | self.stay
+
     def at_goal(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
         return (front == self.goal_front).all(-1) & (back == self.goal_back).all(-1)
 
@@ -471,7 +475,7 @@ class GridCore:
         done = state.done | reached
         t = state.t + 1
         truncated = active & ~done & (t >= self.max_steps)[:, None]
-        present = ~done | self.stay
+        present = self.present(done)
         new = GridState(front=np.where(active[..., None], nf, front), back=np.where(active[..., None], nb, back),
                         done=done, present=present, t=t)
         return StepResult(state=new, reward=reward, terminated=reached, truncated=truncated,

@@ -27,16 +27,13 @@ def _joint_rows(js, plans, t, car, poses, acts, others_done):
     B = len(poses)
     codes = np.full((B, n), P, np.int64)
     act = np.full((B, n), STOP, np.int64)
-    present = np.zeros((B, n), bool)
     for j, (seq, aseq) in plans.items():
-        c = seq[min(t, len(seq) - 1)]
-        codes[:, j] = c
-        present[:, j] = c != P or js.core.stay[j]
+        codes[:, j] = seq[min(t, len(seq) - 1)]
         if t < len(aseq):
             act[:, j] = aseq[t]
     codes[:, car], act[:, car] = poses, acts
-    present[:, car] = (poses != P) | js.core.stay[car]
     done = codes == P
+    present = js.core.present(done)
     pose = np.where(done, js.goal_pose, codes)
     # cars not planned yet are off the map: done (so inactive) and not present
     for j in others_done:

@@ -141,7 +141,7 @@ class JointSearch:
         done = codes == self.P
         pose = np.where(done, self.goal_pose, codes)
         return GridState(front=self.table.front[pose], back=self.table.back[pose], done=done,
-                         present=~done | self.core.stay, t=np.zeros(len(codes), np.int64))
+                         present=self.core.present(done), t=np.zeros(len(codes), np.int64))
 
     def start_problem(self) -> str:
         """Why the start itself breaks the rules ('' if it does not)."""
