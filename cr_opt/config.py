@@ -89,6 +89,7 @@ class OptConfig:
     dual_norm_min: float = 0.9  # lower bound on ||A' lambda|| and ||s|| in the OCPs (see stages.obca._constrain)
     step_check: float | None = 0.25  # m: a car failing its OBCA stage: a step whose body must cut deeper into an
     # obstacle even alone at the slowest step time is named and the solve stops (None: no check)
+    joint_retry: bool = True  # a failed joint stage is tried again from the sequential stage's trajectories
     sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
     active_set_rounds: int = 5
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
@@ -144,7 +145,7 @@ class OptConfig:
         pos_num("dual_reg", allow_zero=True)
         pos_num("dual_norm_min", allow_zero=True)
         if self.dual_norm_min >= 1:
-            raise OptConfigError("dual_norm_min", f"{self.dual_norm_min} leaves no room below the norm bound 1; use < 1")
+            raise OptConfigError("dual_norm_min", f"{self.dual_norm_min} leaves no room below the bound 1; use < 1")
         pos_num("soft_obca", allow_zero=True)
         pos_num("soft_joint", allow_zero=True)
         if self.shrink >= 1.25:
@@ -173,6 +174,7 @@ class OptConfig:
         flag("joint_multipliers")
         flag("obca_retry")
         flag("sequential")
+        flag("joint_retry")
         pos_num("step_check", allow_zero=True, allow_none=True)
 
     @classmethod

@@ -1,20 +1,25 @@
 """``solve``: strategies -> verified trajectories, through the progressive stages of paper section 4.
 
-1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar), 3 H-OBCA duals, 4 OBCA OCP (per car),
-5 car-car duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations).
-A stage that fails is recorded and the next stage still starts from its iterate.
+1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar, longer steps where it fails), 3 H-OBCA
+duals, 4 OBCA OCP (per car; a car that fails at every step time has its steps checked alone, and a step no
+body can drive stops the solve, named), 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved
+while the exact check finds violations; where it fails, tried again from the sequential stage, in which
+each car in turn keeps clear of the cars solved before it). A stage that fails is recorded and the next
+stage still starts from its iterate.
 
-The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean;
-"failed:<stage>" names the stage whose failure left no solution (a failed single-car stage that the joint
-stage recovers from, as when a grid step needs more than Ts_bar, still gives "solved"); "timeout:<stage>"
-or "interrupted:<stage>" names the stage that the time limit (``OptConfig.time_limit``) or a signal cut
-short. ``trajectories`` hold the joint stage's when it converged, else those of the last stage that every
-car passed (the Bezier guess at worst), with non-finite cars dropped, and ``verification`` is their
-independent check. Nothing here raises for a solver failure.
+The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean
+(or, where the joint stage failed, when the sequential stage's trajectories are clean: the result then
+comes from that stage, at the common step time, with a warning); "failed:<stage>" names the stage whose
+failure left no solution (a failed single-car stage that the joint stage recovers from, as when a grid
+step needs more than Ts_bar, still gives "solved"); "timeout:<stage>" or "interrupted:<stage>" names the
+stage that the time limit (``OptConfig.time_limit``) or a signal cut short. ``trajectories`` hold the
+chosen stage's (the best so far: the Bezier guess at worst), with non-finite cars dropped, and
+``verification`` is their independent check. Nothing here raises for a solver failure.
 
-Stage records: name (bezier, guided, hobca_dual, obca, joint_dual, joint), vehicle (single-car stages),
-IPOPT status, iterations, solve seconds, objective; ``extra`` has build_seconds (nlpsol creation),
-variables, constraints, max_violation, and for joint rounds the point counts and the exact clearances.
+Stage records: name (bezier, guided, hobca_dual, obca, obca_steps, seq_dual, seq, joint_dual, joint),
+vehicle (single-car stages), IPOPT status, iterations, solve seconds, objective; ``extra`` has
+build_seconds (nlpsol creation), variables, constraints, max_violation, and for joint rounds the point
+counts and the exact clearances.
 """
 
 from __future__ import annotations
@@ -251,30 +256,61 @@ def _stages(run: _Run) -> bool:
                 static_pts[i] = {**static_pts[i], **add}
                 static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
 
-    # 4b. the common step time, and (sequential) each car in turn kept clear of the cars solved before it:
-    # the joint stage then starts from trajectories that are collision-free between the cars too
+    # 5-6. the common step time, the car-car duals and the joint stage (see _joint_stage); the sequential
+    # stage first where it is on, else where the joint stage fails from the single-car solutions
     Ts0 = stage_Ts()
     Zc, Uc = {}, {}
     for i in ids:  # the same path in element units, driven at the common step time
         Zc[i], Uc[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
-    seq_sols: dict[int, Solution] = {}
     seq_clean = False
     if config.sequential and len(ids) > 1:
-        if _sequential(run, Zc, Uc, Ts0, static_pts, static_duals, seq_sols):
-            chk = dense_check(scenario, guides, Zc, Uc, Ts0, config, {}, {i: {} for i in ids}, tag=SEQ_TAG)
-            seq_clean = chk.clean
-            say(f"stage seq: every car clear of the cars before it; exact check {'clean' if seq_clean else 'not clean'}"
-                f" (clearance {chk.min_pair:.3f} m to cars, {chk.min_static:.3f} m to obstacles)")
-            if seq_clean:
-                run.best = ("seq", progressive["seq"], Ts0)
-        for i in ids if config.obstacle_margin is not None else ():
-            more = static_selection(scenario, Zc[i], config.degree, config.obstacle_margin)
-            add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
-            if add:
-                static_pts[i] = {**static_pts[i], **add}
-                static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
+        seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
+    joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
+    if not joint_ok and config.joint_retry and not config.sequential and len(ids) > 1:
+        # from the single-car solutions the joint stage failed: start again from trajectories in which each
+        # car keeps clear of the cars before it (less overlap, another way into the problem)
+        say(f"stage joint: {status}; retrying from the sequential stage")
+        Zs, Us = {}, {}
+        for i in ids:
+            Zs[i], Us[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
+        seq_clean = _seq_stage(run, Zs, Us, Ts0, static_pts, static_duals)
+        joint_ok, status = _joint_stage(run, Zs, Us, Ts0, static_pts, static_duals, sols)
+    if not joint_ok and seq_clean:  # the sequential trajectories are a solution too, at the common step time
+        run.best = ("seq", progressive["seq"], Ts0)
+        run.warnings.append(f"the joint stage did not converge ({status}); the trajectories are the sequential "
+                            f"stage's, at the common step time Ts = {Ts0:.3f} s")
+        say(f"stage joint: {run.warnings[-1]}")
+        return True
+    return joint_ok
 
-    # 5. car-car duals (and blocks between the columns wherever a warm start is tight)
+
+def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static_duals: dict) -> bool:
+    """The sequential stage on (Z, U), updated in place; True when its result is clean by the exact check
+    (then it is the best result so far)."""
+    scenario, config, guides, ids = run.scenario, run.config, run.guides, run.ids
+    clean = False
+    if _sequential(run, Z, U, Ts0, static_pts, static_duals, {}):
+        chk = dense_check(scenario, guides, Z, U, Ts0, config, {}, {i: {} for i in ids}, tag=SEQ_TAG)
+        clean = chk.clean
+        run.say(f"stage seq: every car clear of the cars before it; exact check {'clean' if clean else 'not clean'}"
+                f" (clearance {chk.min_pair:.3f} m to cars, {chk.min_static:.3f} m to obstacles)")
+        if clean:
+            run.best = ("seq", run.progressive["seq"], Ts0)
+    for i in ids if config.obstacle_margin is not None else ():
+        more = static_selection(scenario, Z[i], config.degree, config.obstacle_margin)
+        add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
+        if add:
+            static_pts[i] = {**static_pts[i], **add}
+            static_duals[i] = _join(static_duals[i], _static_ws(run, Z[i], add, i))
+    return clean
+
+
+def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, static_duals: dict,
+                 sols: dict) -> tuple[bool, str]:
+    """Stages 5 and 6 from (Zc, Uc) at Ts0: the car-car duals, then the joint OCP with the exact check and
+    re-solve (later rounds add blocks and start from the last round's primal-dual solution). Returns
+    (converged with a clean exact check, the last joint status)."""
+    scenario, config, guides, ids, say = run.scenario, run.config, run.guides, run.ids, run.say
     run.check("joint_dual")
     pair_pts = pair_selection(scenario, guides, Zc, config)
     if config.tight_margin > 0:
@@ -284,39 +320,36 @@ def _stages(run: _Run) -> bool:
             static_pts[i] = {**static_pts[i], **add}
             static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
     pair_duals = _pair_ws(run, Zc, pair_pts)
-
-    # 6. joint, with the exact check and re-solve; later rounds add blocks and start from the last round's
-    # primal-dual solution
     init = JointInit(Zc, Uc, static_duals, pair_duals, Ts0)
-    joint_ok = False
     warm = None
+    status = "not run"
     for rnd in range(config.active_set_rounds + 1):
         run.check("joint")
-        # round 0 may start from each car's last single-car multipliers (its sequential or OBCA solve)
-        mult = [seq_sols.get(i, sols[i]) for i in ids] if rnd == 0 and config.joint_multipliers else None
+        # round 0 may start from each car's single-car multipliers (its OBCA solve)
+        mult = [sols[i] for i in ids] if rnd == 0 and config.joint_multipliers else None
         prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm, mult)
         sol = prob.solve()
+        status = sol.status
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())
-        record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat)
+        run.record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat)
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
-            break
+            return False, status
         Ts = float(sol.values["Ts"][0, 0])
         h = Ts / config.elements_per_step
-        progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
+        run.progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
         # even with violations left, a converged joint solve beats the earlier stages
-        run.best = ("joint", progressive["joint"], Ts)
+        run.best = ("joint", run.progressive["joint"], Ts)
         chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
         run.records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
                                      min_clearance_static=_finite(chk.min_static))
         if not config.active_set or chk.clean:
-            joint_ok = True  # clean, or the check is off
-            break
+            return True, status  # clean, or the check is off
         if rnd == config.active_set_rounds:
             say("stage joint: violations left after the last round (active_set_rounds)")
-            break
+            return False, "violations left"
         say(f"stage joint: exact check adds {sum(map(len, chk.new_pairs.values()))} car-car and "
             f"{sum(len(c) for p in chk.new_static.values() for c in p.values())} static points")
         sd: dict[int, StaticDuals | None] = {}
@@ -331,13 +364,7 @@ def _stages(run: _Run) -> bool:
             pd = _join(pd, _pair_ws(run, Z, chk.new_pairs))
         init = JointInit(Z, U, sd, pd, Ts)
         warm = sol
-    if not joint_ok and seq_clean:  # the sequential trajectories are a solution too, at the common step time
-        run.best = ("seq", progressive["seq"], Ts0)
-        run.warnings.append(f"the joint stage did not converge ({sol.status}); the trajectories are the sequential "
-                            f"stage's, at the common step time Ts = {Ts0:.3f} s")
-        say(f"stage joint: {run.warnings[-1]}")
-        return True
-    return joint_ok
+    return False, status
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add

@@ -236,3 +236,25 @@ def test_retimed_keeps_the_path_and_the_dynamics():
     np.testing.assert_allclose(Z2[3], 0.75 * Z[3])
     np.testing.assert_allclose(res2[[0, 1, 2, 4]], res[[0, 1, 2, 4]], atol=1e-12)  # x, y, psi, delta: same
     np.testing.assert_allclose(res2[3], 0.75 * res[3], atol=1e-12)  # v: scaled with it (0 stays 0)
+
+
+def test_a_failed_joint_stage_is_retried_from_the_sequential_stage(monkeypatch):
+    import cr_opt.solve as solve_mod
+
+    real = solve_mod.build_joint
+    calls = []
+
+    def first_fails(scenario, guides, config, *a, **k):
+        calls.append(1)  # the first joint solve gets one iteration: it fails as a hard start does
+        return real(scenario, guides, replace(config, max_iter=1) if len(calls) == 1 else config, *a, **k)
+
+    monkeypatch.setattr(solve_mod, "build_joint", first_fails)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG))
+    names = [rec.name for rec in r.stages]
+    first_joint = names.index("joint")
+    assert not r.stages[first_joint].success and "seq" in names[first_joint:]
+    assert r.status == "solved" and r.stage in ("joint", "seq") and r.verified
+    calls.clear()
+    off = solve(s, OptConfig(**CFG, joint_retry=False))  # off: no second way in
+    assert "seq" not in [rec.name for rec in off.stages] and off.status == "failed:joint"

@@ -27,6 +27,7 @@ dual_reg: 0.0             # weight of ||duals||^2 in the OCP objectives
 dual_norm_min: 0.9        # lower bound on the OBCA dual norms in the OCPs (keeps gradients where bodies overlap)
 soft_obca: 0.0            # > 0: elastic distance bounds in the single-car OBCA stages, with this penalty
 soft_joint: 0.0           # > 0: elastic distance bounds in the joint stage, with this penalty
+joint_retry: true         # a failed joint stage is tried again from the sequential stage's trajectories
 sequential: false         # before the joint stage, each car in turn keeps clear of the cars solved before it
 obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
 refine_points: 16        # uniform block points per element the exact check finds violated
