@@ -327,6 +327,9 @@ class Progress:
             self.bar.close()
 
 
+_SECOND_SIGNAL = False  # a KeyboardInterrupt from the second signal (the loop had been asked to stop)
+
+
 class StopSignals:
     """SIGINT / SIGTERM ask the loop to stop after the current batch (it then saves everything); a second
     one raises KeyboardInterrupt at once. Installed only in the main thread (Python's rule)."""
@@ -338,7 +341,9 @@ class StopSignals:
         self._previous: dict[int, Any] = {}
 
     def _handler(self, signum, frame) -> None:
+        global _SECOND_SIGNAL
         if self.received is not None:
+            _SECOND_SIGNAL = True
             raise KeyboardInterrupt
         self.received = signum
         print(f"\n[cr-train] {signal.Signals(signum).name}: stopping after this batch and saving (again to abort)",
@@ -766,7 +771,8 @@ def main() -> None:
     try:
         app()
     except KeyboardInterrupt:
-        print("\n[cr-train] aborted (a second interrupt): no final save; the last periodic checkpoint stands",
+        print("\n[cr-train] aborted " + ("(a second interrupt): no final save; the last periodic checkpoint stands"
+                                        if _SECOND_SIGNAL else "before training started: nothing to save"),
               file=sys.stderr)
         sys.exit(130)
     from cr_torchrl.sweep import FAILED_JOBS
