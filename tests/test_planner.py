@@ -365,7 +365,7 @@ def test_save_strip_handles_leave_stay_and_incomplete(tmp_path, parking_plans):
 
 # -- memory, many cars -----------------------------------------------------------------------------------
 MEMORY_CHILD = """
-import json, resource, sys
+import json, sys
 from cr_opt.scenario import scenario_from_dict
 from cr_torchrl.planner import plan
 W = H = 60
@@ -374,8 +374,9 @@ sc = scenario_from_dict({"name": "big", "map": rows, "vehicles": [
     {"id": 0, "start": {"front": [6, 5], "back": [5, 5]}, "goal": {"front": [50, 40], "back": [49, 40]}},
     {"id": 1, "start": {"front": [50, 10], "back": [51, 10]}, "goal": {"front": [8, 45], "back": [9, 45]}}]})
 r = plan(sc, time_budget_s=60)
-print(json.dumps({"status": r.status, "makespan": r.makespan,
-                  "maxrss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+# VmHWM is this process image's peak RSS; ru_maxrss would also count the forking parent (the test runner)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(json.dumps({"status": r.status, "makespan": r.makespan, "maxrss_kb": hwm}))
 """
 
 
