@@ -107,6 +107,7 @@ class _Run:
         self.best: tuple[str, dict[int, CarTrajectory], float | None] | None = None
         self.problems: list[dict] = []
         self.warnings: list[str] = []
+        self.blamed: set[tuple[str, int]] = set()  # (stage, car) whose steps were checked
         self.guides: dict[int, CarGuide] = {}
         for v in self.scenario.vehicles:
             try:
@@ -191,13 +192,17 @@ def _stages(run: _Run) -> bool:
 
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
 
-    def single_stage(name: str, build, retry=None) -> tuple[dict, dict, dict, bool]:
+    def single_stage(name: str, build, retry=None, blame_first=None) -> tuple[dict, dict, dict, bool]:
+        """Every car's solve, retried with longer steps where it fails; ``blame_first(i, sol, Ts)`` runs
+        the step check after a car's first failure, before its (costly) retries."""
         Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
         for i in ids:
             run.check(name)
             sol = _clear(build(i, car_cfg[i]).solve(), config)
             record(name, sol, i, Ts=car_cfg[i].Ts_bar)
+            if not sol.success and blame_first is not None:
+                blame_first(i, sol, car_cfg[i].Ts_bar)
             tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
                      and f * config.Ts_bar > car_cfg[i].Ts_bar + 1e-9]  # only steps longer than the car's now
             for factor in tries if not sol.success else ():
@@ -242,7 +247,11 @@ def _stages(run: _Run) -> bool:
         Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
         return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i])
 
-    Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None)
+    def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
+        _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
+
+    Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None,
+                                    blame_first=blame_obca)
     if ok:
         run.best = ("obca", progressive["obca"], stage_Ts())
     _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
@@ -416,12 +425,16 @@ def _clear(sol: Solution, config: OptConfig) -> Solution:
 
 
 def _blame_steps(run: _Run, cars: list[int], stage: str, obstacles: bool, Z: dict, Ts: dict) -> None:
-    """For each car that failed ``stage`` at every step time: drive each of its steps alone, as slowly as
-    allowed (``cr_opt.stages.steps``). A step that cannot be driven even so is named in the problems and the
+    """For each car that failed ``stage`` (the OBCA stage: at its first step time, before the costly retries;
+    the guided stage: at every step time): drive each of its steps alone, as slowly as allowed
+    (``cr_opt.stages.steps``). A step that cannot be driven even so is named in the problems and the
     solve stops here (no later stage can succeed); where every step is drivable alone, the solve goes on."""
     if run.config.step_check is None:
         return
     for i in cars:
+        if (stage, i) in run.blamed:
+            continue
+        run.blamed.add((stage, i))
         run.check(f"{stage}_steps")
         states = run.strategies.states[i]
         verdicts = check_steps(run.scenario, run.guides[i], states, run.config, obstacles, Z=Z[i], Ts=Ts[i],
