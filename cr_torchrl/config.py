@@ -92,6 +92,10 @@ class ModelConfig:
     # computed from the car's own cells, which its observation shows. Without it every 4-car run collapsed
     # to "everybody stops".
     legal_actions: bool = True
+    # with legal_actions, under env.rules=body: skip also the moves that the body rules refuse for the car
+    # alone (its body at the new pose too close to an obstacle, or the move check); like wall blocks they are
+    # never better than Stop, so the optimum is unchanged (no effect under plain rules)
+    legal_body: bool = True
     # a fixed first layer that re-encodes each grid cell's pixels as a one-hot object class (wall, free,
     # car front/back or goal front/back of each colour), then the CNN runs on the [classes, 14, 14] grid
     decode_cells: bool = True

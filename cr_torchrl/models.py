@@ -152,17 +152,23 @@ def build_qnet(model_cfg, obs_shape: Sequence[int], ppc: int | None = None) -> S
 MASK_KEY = (GROUP, "action_mask")
 
 
-def legal_actions(core, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+def legal_actions(core, front: np.ndarray, back: np.ndarray, body: bool = True) -> np.ndarray:
     """[..., 7] bool: the actions whose move is not refused by a wall (step 1 of the rules) and does not end
-    diagonally between two wall cells (the walled "X"). Both are never better than Stop: the car stays where
-    it is either way and is penalised ``r_c`` instead of ``r_s``; Stop is always legal. A car's own cells and
-    the walls are in its observation, so this mask is a function of the observation."""
+    diagonally between two wall cells (the walled "X"); with ``body`` (the default), also not refused by the
+    core's body rules for the car alone (``GridCore.alone_refused``: its body at the new pose too close to an
+    obstacle, or the move check; nothing under the plain rules). All of these are never better than Stop:
+    the car stays where it is either way and is penalised ``r_c`` instead of ``r_s``; Stop is always legal.
+    The mask depends only on the car's own cells (``front``, ``back`` [..., n, 2], the car dim last, as the
+    start-pose move check needs) and the scenario: never on the other cars."""
     front = np.asarray(front, dtype=np.int64)
     back = np.asarray(back, dtype=np.int64)
     out = np.ones((*front.shape[:-1], N_ACTIONS), dtype=bool)
     for a in range(1, N_ACTIONS):
-        nf, nb = core.apply(front, back, np.full(front.shape[:-1], a, dtype=np.int64))
+        act = np.full(front.shape[:-1], a, dtype=np.int64)
+        nf, nb = core.apply(front, back, act)
         blocked = core.wall(nf) | core.wall(nb)
+        if body:
+            blocked |= core.alone_refused(front, back, act)
         diag = (nf[..., 0] != nb[..., 0]) & (nf[..., 1] != nb[..., 1])
         c1 = np.stack([nf[..., 0], nb[..., 1]], -1)
         c2 = np.stack([nb[..., 0], nf[..., 1]], -1)
@@ -171,18 +177,20 @@ def legal_actions(core, front: np.ndarray, back: np.ndarray) -> np.ndarray:
 
 
 class LegalActions(Transform):
-    """Adds ``("agents", "action_mask")`` [..., n_cars, 7] from each car's cells (``("agents", "info")``)."""
+    """Adds ``("agents", "action_mask")`` [..., n_cars, 7] from each car's cells (``("agents", "info")``);
+    ``body``: :func:`legal_actions`'s (the moves the body rules refuse for a car alone are masked too)."""
 
-    def __init__(self, core):
+    def __init__(self, core, body: bool = True):
         super().__init__(in_keys=[], out_keys=[MASK_KEY])
         self.core = core
+        self.body = bool(body)
 
     def _mask(self, td):
         info = td.get((GROUP, "info"))
         front = info.get("front").to(torch.int64).cpu().numpy()
         back = info.get("back").to(torch.int64).cpu().numpy()
         alive = td.get((GROUP, "mask")).cpu().numpy().astype(bool)
-        m = legal_actions(self.core, front, back)
+        m = legal_actions(self.core, front, back, self.body)
         m[~alive] = False
         m[~alive, 0] = True  # finished cars: Stop only (their action is ignored)
         return torch.from_numpy(m)

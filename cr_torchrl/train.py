@@ -394,19 +394,24 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
 
     options, eval_options = env_options(cfg), env_options(cfg, eval=True)
     env = make_env(cfg, scenario, options)
-    masked = bool(cfg.model.legal_actions)
+    masked, body_mask = bool(cfg.model.legal_actions), bool(cfg.model.legal_body)
     if masked:
         from torchrl.envs import TransformedEnv
 
         from cr_torchrl.envs.options import build_core
         from cr_torchrl.models import LegalActions
 
-        env = TransformedEnv(env, LegalActions(build_core(scenario, options)[0]))
+        env = TransformedEnv(env, LegalActions(build_core(scenario, options)[0], body=body_mask))
     env.set_seed(seed)
     n_cars = scenario.n_vehicles
     action_spec = env.full_action_spec_unbatched
     obs_shape = tuple(env.observation_spec[GROUP, "observation"].shape[-3:])
     eval_env = make_eval_env(scenario, eval_options, masked)
+    if masked:  # evaluate with the training's mask (make_eval_env's LegalActions masks body moves by default)
+        from cr_torchrl.models import LegalActions
+
+        assert isinstance(eval_env.transform, LegalActions), type(eval_env.transform)
+        eval_env.transform.body = body_mask
 
     net = build_qnet(cfg.model, obs_shape, ppc=int(cfg.env.pixels_per_cell))
     policy = q_policy(net, action_spec, masked=masked)
@@ -446,6 +451,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
         return S.elapsed_s + time.time() - t_start
 
     meta = {"scenario": scenario.to_dict(), "seed": seed, "preset": cfg.preset, "legal_actions": masked,
+            "legal_body": body_mask,
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
                             "max_steps": int(cfg.env.eval_max_steps),
                             "arrival": OmegaConf.to_container(cfg.env, resolve=True)["arrival"],

@@ -61,6 +61,8 @@ def test_smoke_each_backend(tmp_path, backend):
     assert res["agent_steps"] > 0 and res["updates"] > 0
     assert (tmp_path / "policy.pt").exists() and (tmp_path / "checkpoints" / "last.pt").exists()
     assert json.loads((tmp_path / "result.json").read_text())["frames"] == res["frames"]
+    meta = torch.load(tmp_path / "policy.pt", weights_only=False)["meta"]
+    assert meta["legal_actions"] and meta["legal_body"]  # the policy file says which mask it was trained with
 
 
 def test_paper_preset_smoke(tmp_path):
@@ -93,6 +95,7 @@ def test_config_groups_and_presets():
     cfg = cfg_of()
     assert cfg.scenario == "parking_4v" and cfg.preset == "fast" and cfg.train.stop == "best"
     assert cfg.buffer.prioritized and cfg.model.legal_actions and cfg.reward.scale == 1e-3
+    assert cfg.model.legal_body and cfg.env.rules == "body"  # the mask skips moves the body rules refuse alone
     cfg = cfg_of("preset=paper")
     assert cfg.model.name == "nature" and cfg.env.pixels_per_cell == 10 and cfg.optim.lr == 5e-3
     assert cfg.exploration.eps_end == 0.2 and cfg.buffer.size == 100_000 and cfg.model.channels == [32, 64, 64]

@@ -60,3 +60,87 @@ def test_lookup_equals_the_one_hot_conv():
     g1 = torch.autograd.grad(fast.sum(), net.features[0].weight)[0]
     g2 = torch.autograd.grad(slow.sum(), net.features[0].weight)[0]
     assert torch.allclose(g1, g2, atol=1e-5)
+
+
+# --- the legal-move mask under the body rules ---------------------------------------------------------------
+# turning FR from (0,1)/(0,0) ends diagonally beside the wall cell (0,2): the nominal body is 0.9 m inside the
+# obstacle derived from that wall; no wall refuses the move and (1,1) is free, so only the body rules refuse it
+_ROWS, _CARS = ["#....", ".....", "....."], [((0, 1), (0, 0), (4, 0), (3, 0))]
+
+
+class _PrefersFR(torch.nn.Module):
+    """A stand-in Q-network whose greedy choice is FR, then F, for every car."""
+
+    def forward(self, obs):
+        q = torch.tensor([0.0, 10.0, 5.0, 1.0, 1.0, 1.0, 1.0])
+        return q.expand(*obs.shape[:-3], 7).clone()
+
+
+def _masked_env(rules: str, body: bool = True):
+    from torchrl.envs import TransformedEnv
+
+    from cr_torchrl.envs.batched import BatchedParkingEnv
+    from cr_torchrl.models import LegalActions
+    from tests.grid_helpers import small_scenario
+
+    env = BatchedParkingEnv(small_scenario(_ROWS, _CARS), num_envs=1,
+                            options=EnvOptions(pixels_per_cell=2, rules=rules))
+    return TransformedEnv(env, LegalActions(env.core, body=body))
+
+
+@pytest.mark.parametrize("rules", ["plain", "body"])
+def test_body_mask_refused_alone_moves_and_greedy_never_picks_them(rules):
+    import numpy as np
+
+    from cr_torchrl.grid.rules import FR
+    from cr_torchrl.models import MASK_KEY, egreedy, legal_actions, q_policy
+
+    env = _masked_env(rules)
+    core = env.base_env.core
+    st = core.reset(1)
+    refused = bool(core.alone_refused(st.front, st.back, np.array([[FR]]))[0, 0])
+    assert refused == (rules == "body")  # the body rules refuse it for the car alone; the plain rules do not
+    # taken, the move is not made and costs r_c: never better than Stop
+    res = core.step(core.reset(1), np.array([[FR]]))
+    assert bool(res.collided[0, 0]) == refused and ((res.state.front == st.front).all() == refused)
+    mask = legal_actions(core, st.front, st.back)[0, 0]
+    walls_only = legal_actions(core, st.front, st.back, body=False)[0, 0]
+    assert walls_only[FR] and mask[FR] == (not refused)
+    assert (mask == walls_only).tolist() == [a != FR or not refused for a in range(7)]
+    # the transform's mask is the same, and the greedy policy (a network that prefers FR) never picks FR
+    td = env.reset()
+    assert td.get(MASK_KEY)[0, 0].tolist() == mask.tolist()
+    spec = env.full_action_spec_unbatched
+    act = int(q_policy(_PrefersFR(), spec, masked=True)(td.clone()).get(("agents", "action"))[0, 0])
+    q = _PrefersFR()(torch.zeros(1, 3, 1, 1)).numpy()[0]
+    assert act == int(np.argmax(np.where(mask, q, -np.inf))) and (act == FR) == (not refused)
+    # nor does the random choice of epsilon-greedy
+    explore = egreedy(spec, 1.0, masked=True)
+    picks = {int(explore(q_policy(_PrefersFR(), spec, masked=True)(td.clone())).get(("agents", "action"))[0, 0])
+             for _ in range(300)}
+    assert (FR in picks) == (not refused) and picks <= set(np.nonzero(mask)[0].tolist())
+
+
+def test_body_mask_is_the_car_alone_rule_everywhere_and_a_no_op_under_plain():
+    """On every pose of every car of parking_4v and of the small walled map: under body the mask is the
+    walls-only mask minus exactly the moves the core refuses for the car alone; under plain it is the
+    walls-only mask (nothing changes)."""
+    import numpy as np
+
+    from cr_torchrl.grid.rules import DIRS
+    from cr_torchrl.models import legal_actions
+    from tests.grid_helpers import small_scenario
+
+    for sc in ("parking_4v", small_scenario(_ROWS, _CARS)):
+        for rules in ("plain", "body"):
+            core, _ = build_core(sc, EnvOptions(pixels_per_cell=2, rules=rules))
+            poses = [(b + DIRS[h], b) for x in range(core.W) for y in range(core.H) for h in range(8)
+                     for b in [np.array([x, y])] if not core.wall(b) and not core.wall(b + DIRS[h])]
+            f = np.stack([p[0] for p in poses])[:, None].repeat(core.n, 1)  # every pose, for every car
+            b = np.stack([p[1] for p in poses])[:, None].repeat(core.n, 1)
+            m, w = legal_actions(core, f, b), legal_actions(core, f, b, body=False)
+            alone = np.stack([core.alone_refused(f, b, np.full(f.shape[:2], a)) for a in range(7)], -1)
+            if rules == "plain":
+                assert (m == w).all() and not alone.any()
+            else:
+                assert (m == (w & ~alone)).all()
