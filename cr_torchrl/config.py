@@ -178,6 +178,11 @@ class TrainSectionConfig:
     # stop=best: after the first solve, at most patience x (the frames the first solve took) more frames
     patience: float = 1.0
     checkpoint_minutes: float = 2.0  # wall-clock minutes between checkpoints (0: only at the end)
+    # a wall-clock budget for the training loop (minutes, counted across resumes; null: none): the run then
+    # ends like a spent frame budget (stopped: time budget), with its final evaluation, checkpoint,
+    # policy.pt (the best evaluated policy) and result.json. Unlike the frame budgets it depends on the
+    # machine's speed, so a capped run is reproducible only up to where the cap cut it
+    max_minutes: float | None = None
     policy_file: str = "policy.pt"
 
 
@@ -347,6 +352,8 @@ def validate(cfg: DictConfig | dict, source: str | None = None) -> None:
           "first solve took")
     check("train.checkpoint_minutes", get("train.checkpoint_minutes") >= 0, "must be >= 0",
           "0 writes a checkpoint only at the end")
+    if get("train.max_minutes") is not None:
+        positive("train.max_minutes")
     check("train.policy_file", bool(get("train.policy_file")), "must be a file name", "e.g. policy.pt")
     positive("num_threads", integer=True)
     check("scenario", bool(get("scenario")), "missing", "give a name under conf/scenario/ or a YAML path")

@@ -22,8 +22,10 @@ Examples::
 Every output goes under the Hydra run directory (``hydra.run.dir``; Hydra 1.3 does not chdir): ``tb/``
 (TensorBoard), ``checkpoints/last.pt`` (every ``train.checkpoint_minutes`` and at the end),
 ``policy.pt`` (the best evaluated policy, the small file ``cr-rollout`` reads), ``train_config.yaml`` and
-``result.json``. Ctrl-C or SIGTERM finishes the current batch, writes all of them (``stopped:
-interrupted``) and exits with one line (status 130 / 143); a second Ctrl-C aborts at once.
+``result.json``. ``train.max_minutes`` caps the loop's wall-clock: the run then ends as a spent budget does
+(``stopped: time budget``), with the best evaluated policy in ``policy.pt``. Ctrl-C or SIGTERM finishes the
+current batch, writes all of them (``stopped: interrupted``) and exits with one line (status 130 / 143); a
+second Ctrl-C aborts at once.
 ``resume=<run dir>`` continues in that run directory with its saved config; value overrides given with it
 (e.g. a larger ``collector.total_frames``) are applied on top.
 """
@@ -541,6 +543,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
 
     next_eval = (S.frames // eval_interval() + 1) * eval_interval()
     ckpt_s = float(cfg.train.checkpoint_minutes) * 60.0
+    max_wall_s = float(cfg.train.max_minutes) * 60.0 if cfg.train.max_minutes is not None else math.inf
     next_ckpt = time.time() + ckpt_s if ckpt_s > 0 else math.inf
     t_log, f_log = time.time(), S.frames
     last_loss, last_q, recent_eps = float("nan"), float("nan"), []
@@ -650,6 +653,9 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                     break
                 if max_agent_steps is not None and S.agent_steps >= int(max_agent_steps):
                     stopped_reason = "agent-step budget"
+                    break
+                if wall() >= max_wall_s:
+                    stopped_reason = "time budget"
                     break
         finally:
             collector.shutdown()

@@ -144,12 +144,25 @@ def test_config_files_hold_only_what_differs_from_the_dataclasses():
     ("reward.scale=-1", "reward.scale"), ("env.pixels_per_cell=1", "env.pixels_per_cell"),
     ("train.stop=forever", "train.stop"), ("buffer.storage=disk", "buffer.storage"),
     ("+reward.colision=-1", "reward.colision"), ("+foo=1", "foo"), ("env.rules=strict", "env.rules"),
-    ("env.body_clearance=-0.1", "env.body_clearance"),
+    ("env.body_clearance=-0.1", "env.body_clearance"), ("train.max_minutes=0", "train.max_minutes"),
 ])
 def test_bad_values_and_unknown_keys_refused(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as e:
         validate(cfg_of(override))
     assert "fix:" in str(e.value)
+
+
+def test_time_budget_ends_the_run_like_a_spent_budget(tmp_path):
+    """train.max_minutes: a wall-clock cap on the loop; the run ends with its final evaluation, checkpoint,
+    policy.pt and result.json (stopped: time budget), long before its frame budget."""
+    cfg = cfg_of(*TINY, "collector.total_frames=10000000", "collector.max_agent_steps=null", "train.stop=budget",
+                 "train.max_minutes=0.05", "logger.backend=none")
+    t0 = time.time()
+    res = train(cfg, tmp_path)
+    assert res["stopped"] == "time budget" and 3.0 <= res["wall_s"] < 30 and time.time() - t0 < 60
+    assert 0 < res["frames"] < 10_000_000 and res["final"]["frames"] == res["frames"]
+    assert (tmp_path / "policy.pt").exists() and (tmp_path / "checkpoints" / "last.pt").exists()
+    assert json.loads((tmp_path / "result.json").read_text())["stopped"] == "time budget"
 
 
 def test_cli_refuses_before_any_work(tmp_path):
