@@ -22,6 +22,38 @@ _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
 
 
 @contextmanager
+def _filtered_stderr(drop: str) -> Iterator[None]:
+    """C-level stderr goes through a temporary file while inside; afterwards its lines are passed on except
+    those containing ``drop`` (CasADi warns "KeyboardInterruptException" on stderr when a signal aborts IPOPT,
+    which is how a time limit or Ctrl-C stops a solve here: no news to the user)."""
+    import os
+    import sys
+    import tempfile
+
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stderr (e.g. captured): nothing to filter
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+            kept = "".join(line for line in text.splitlines(keepends=True) if drop not in line)
+            if kept:
+                sys.stderr.write(kept)
+                sys.stderr.flush()
+
+
+@contextmanager
 def use_budget(budget: Budget | None) -> Iterator[None]:
     """Every problem built inside gets ``budget`` (so the stage builders need not pass it along)."""
     token = _BUDGET.set(budget)
@@ -245,7 +277,7 @@ class Problem:
                 r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
                                 lam_x0=self.lam_x0, lam_g0=self.lam_g0)
             else:
-                with budget.solver_call():
+                with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
                     r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
                                     lam_x0=self.lam_x0, lam_g0=self.lam_g0)
             stats = self.solver.stats()
