@@ -192,15 +192,21 @@ def _stages(run: _Run) -> bool:
 
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
 
-    def single_stage(name: str, build, retry=None, blame_first=None) -> tuple[dict, dict, dict, bool]:
+    def single_stage(name: str, build, retry=None, blame_first=None, refine=None) -> tuple[dict, dict, dict, bool]:
         """Every car's solve, retried with longer steps where it fails; ``blame_first(i, sol, Ts)`` runs
-        the step check after a car's first failure, before its (costly) retries."""
+        the step check after a car's first failure, before its (costly) retries; ``refine(i, sol, cfg)``
+        may re-solve a converged solve (the exact check)."""
         Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
+
+        def attempt(i: int, cfg: OptConfig, **extra) -> Solution:
+            sol = _clear(build(i, cfg).solve(), config)
+            record(name, sol, i, Ts=cfg.Ts_bar, **extra)
+            return refine(i, sol, cfg) if refine is not None and sol.success else sol
+
         for i in ids:
             run.check(name)
-            sol = _clear(build(i, car_cfg[i]).solve(), config)
-            record(name, sol, i, Ts=car_cfg[i].Ts_bar)
+            sol = attempt(i, car_cfg[i])
             if not sol.success and blame_first is not None:
                 blame_first(i, sol, car_cfg[i].Ts_bar)
             tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
@@ -208,8 +214,7 @@ def _stages(run: _Run) -> bool:
             for factor in tries if not sol.success else ():
                 run.check(name)
                 cfg = replace(config, Ts_bar=config.Ts_bar * factor)
-                sol2 = _clear(build(i, cfg).solve(), config)
-                record(name, sol2, i, Ts=cfg.Ts_bar, retry=True)
+                sol2 = attempt(i, cfg, retry=True)
                 if sol2.success or factor == tries[-1]:
                     sol, car_cfg[i] = sol2, cfg
                 if sol2.success:
@@ -250,8 +255,28 @@ def _stages(run: _Run) -> bool:
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
         _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
 
+    def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
+        """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
+        an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
+        for rnd in range(config.active_set_rounds if config.active_set else 0):
+            Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
+            chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, cfg.Ts_bar, config, {}, {i: static_pts[i]},
+                              tag=OBCA_TAG + rnd)
+            add = chk.new_static.get(i)
+            if not add:
+                return sol
+            say(f"stage obca car {i}: exact check adds {sum(map(len, add.values()))} static points "
+                f"(clearance {chk.min_static:.3f} m)")
+            duals = _join(static_duals_from(sol, f"c{i}", static_pts[i]), _static_ws(run, Z, add, i))
+            static_pts[i] = {**static_pts[i], **add}
+            sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals).solve(), config)
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
+            if not sol.success:
+                return sol
+        return sol
+
     Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None,
-                                    blame_first=blame_obca)
+                                    blame_first=blame_obca, refine=refine_obca)
     if ok:
         run.best = ("obca", progressive["obca"], stage_Ts())
     _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
@@ -377,6 +402,7 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
+OBCA_TAG = 30  # block tags of the static points that the OBCA stage's exact check adds (one per round)
 SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed
 # trajectories of the earlier cars leave no room, to the least overlap, which still helps the joint stage
 SEQ_MAX_ITER = 300

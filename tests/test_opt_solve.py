@@ -258,3 +258,27 @@ def test_a_failed_joint_stage_is_retried_from_the_sequential_stage(monkeypatch):
     calls.clear()
     off = solve(s, OptConfig(**CFG, joint_retry=False))  # off: no second way in
     assert "seq" not in [rec.name for rec in off.stages] and off.status == "failed:joint"
+
+
+def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
+    # the static blocks are pruned to where the guided path comes near an obstacle; a car that the OBCA solve
+    # moves into another obstacle was accepted before. Here no block at all is selected from the guided path:
+    # the exact check must find the penetration, add points and re-solve until the car is clear
+    import cr_opt.solve as solve_mod
+
+    real = solve_mod.static_selection
+    calls = []
+
+    def nothing_first(scenario, Z, degree, margin, tag=0):
+        calls.append(1)  # the first two calls select the blocks of the two cars' OBCA stages
+        return {} if len(calls) <= 2 else real(scenario, Z, degree, margin, tag)
+
+    monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG))
+    refined = [rec for rec in r.stages if rec.name == "obca" and rec.extra.get("refine")]
+    assert refined and all(rec.success for rec in refined)  # re-solved after the exact check, and clear
+    assert r.status == "solved" and r.verified
+    for vid in refined[:1]:
+        tr = r.progressive["obca"][vid.vehicle]
+        assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
