@@ -18,6 +18,11 @@ parking_4v): every lot solved within 15 minutes, the rollout's makespan within 1
 optimum under the same rules on average, every rollout optimised by cr-opt and verified.
 Wall-clock is the whole cr-train process (start-up included); run it under the shared lock
 (``flock /tmp/cr_heavy.lock``), the machine is shared.
+
+Each training run is capped by ``--max-minutes`` (cr-train's ``train.max_minutes``, the loop's wall-clock):
+by default 5.5 minutes per seed (the 6-minute target less the process start-up and the final save) and
+14.5 minutes per lot with ``--suite``; a run the cap stops ends cleanly (``stopped: time budget``) with its
+best evaluated policy, which is what its row reports. ``--max-minutes 0`` runs uncapped.
 """
 
 from __future__ import annotations
@@ -150,7 +155,8 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
         lines.append(f"\n{sc}: {sum(r['solved'] for r in rs)}/{len(rs)} solved; mean best makespan "
                      f"{fmt(_mean(rs, 'best_makespan'), '.2f')} (at the first solve: "
                      f"{fmt(_mean(rs, 'first_makespan'), '.2f')}); longest wall-clock "
-                     f"{max(r['wall_s'] for r in rs):.0f} s")
+                     f"{max(r['wall_s'] for r in rs):.0f} s; {sum(r['wall_s'] <= 360 for r in rs)}/{len(rs)} "
+                     f"within 6 min (target: mean best makespan <= 8, each seed within 6 min)")
     return "\n".join(lines)
 
 
@@ -348,8 +354,16 @@ def main(argv: list[str] | None = None) -> int:
                          "cr-rollout, the planner's optimum under the same rules, cr-opt solve, verification")
     ap.add_argument("--no-baseline", action="store_true", help="--suite: leave parking_4v out")
     ap.add_argument("--opt", nargs="*", default=[], metavar="ARG", help="--suite: extra cr-opt solve arguments")
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="wall-clock cap of each training loop (train.max_minutes; default 5.5, with --suite 14.5; "
+                         "0: none)")
     ap.add_argument("extra", nargs="*", help="cr-train overrides (after --)")
     args = ap.parse_args(argv)
+    cap = args.max_minutes if args.max_minutes is not None else (14.5 if args.suite else 5.5)
+    if cap < 0:
+        ap.error(f"--max-minutes: must be >= 0, got {cap}")
+    if cap > 0 and not args.compare_replay:
+        args.extra = [f"train.max_minutes={cap}", *args.extra]
     out = args.out or REPO / "outputs" / "bench_train" / time.strftime("%Y-%m-%d_%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)
     if args.compare_replay:
