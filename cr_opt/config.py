@@ -92,6 +92,8 @@ class OptConfig:
     joint_retry: bool = True  # a failed joint stage is tried again from the sequential stage's trajectories
     sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
     active_set_rounds: int = 5
+    obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
+    # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
@@ -131,6 +133,7 @@ class OptConfig:
         pos_int("elements_per_step")
         pos_int("max_iter")
         pos_int("active_set_rounds", 0)
+        pos_int("obca_refine_rounds", 0)
         pos_int("dense_check_points")
         pos_int("refine_points")
         pos_int("print_level", 0)

@@ -258,7 +258,7 @@ def _stages(run: _Run) -> bool:
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
         an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
-        for rnd in range(config.active_set_rounds if config.active_set else 0):
+        for rnd in range(config.obca_refine_rounds if config.active_set else 0):
             Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
             chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, cfg.Ts_bar, config, {}, {i: static_pts[i]},
                               tag=OBCA_TAG + rnd)

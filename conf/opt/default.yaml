@@ -20,6 +20,7 @@ max_iter: 1000
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
+obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_check: 0.25          # m: a step that must cut deeper into an obstacle even alone and slowly is named, the solve stops (null: off)
