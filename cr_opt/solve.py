@@ -269,6 +269,9 @@ def _stages(run: _Run) -> bool:
                 f"(clearance {chk.min_static:.3f} m)")
             duals = _join(static_duals_from(sol, f"c{i}", static_pts[i]), _static_ws(run, Z, add, i))
             static_pts[i] = {**static_pts[i], **add}
+            # the points stay for the car's retries, which start from its guided path: their duals there too
+            # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
+            static_duals[i] = _join(static_duals[i], _static_ws(run, Zg[i], add, i))
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals).solve(), config)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
             if not sol.success:
