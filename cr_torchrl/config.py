@@ -201,7 +201,9 @@ class TrainConfig:
     train: TrainSectionConfig = field(default_factory=TrainSectionConfig)
     preset: str = "fast"
     seed: int = 0
-    num_threads: int = 1  # torch threads; 1 is fastest on a shared 2-core CPU (measured)
+    # torch threads of the gradient updates: 2 trained 1.39x faster than 1 on the idle 2-core CPU (30,720
+    # frames, 2026-12-17); give 1 per job when jobs run side by side (the joblib launcher)
+    num_threads: int = 2
     resume: str | None = None  # a run directory (or a checkpoint file) to continue
 
 

@@ -111,8 +111,9 @@ class SharedCNN(nn.Module):
         self.value = nn.Linear(d, 1) if dueling else None
         self.in_shape = tuple(in_shape)
         first = self.features[0]
-        # a 1 x 1 conv on the decoder's one-hot classes is a lookup of its weight columns: the same function
-        # and parameters, without the one-hot tensor (it cost a third of the training time at 8-car colours)
+        # a 1 x 1 conv on the decoder's one-hot classes, computed as a scattered one-hot times the weight (a
+        # matmul): the same function and parameters as the conv (and as an embedding lookup), 1.3x faster per
+        # update step than either on one CPU thread (scripts/bench_train.py; embedding's backward is slow)
         self.lookup = (self.decoder is not None and first.kernel_size == (1, 1) and first.stride == (1, 1)
                        and first.padding == (0, 0))
 
@@ -127,8 +128,10 @@ class SharedCNN(nn.Module):
         if self.lookup:
             conv = self.features[0]
             cls = self.decoder.classes_of(x)  # [B, h, w]
+            b, hh, ww = cls.shape
             w = conv.weight[:, :, 0, 0]  # [C_out, classes]
-            y = nn.functional.embedding(cls, w.t()).permute(0, 3, 1, 2) + conv.bias.view(1, -1, 1, 1)
+            onehot = torch.zeros(b * hh * ww, w.shape[1], dtype=w.dtype).scatter_(1, cls.reshape(-1, 1), 1.0)
+            y = nn.functional.linear(onehot, w, conv.bias).view(b, hh, ww, -1).permute(0, 3, 1, 2)
             feat = self.features[1:](y)
         else:
             feat = self.features(self._prep(x))

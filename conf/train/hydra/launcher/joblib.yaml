@@ -1,5 +1,5 @@
 # Local parallel sweeps (hydra-joblib-launcher): one process per sweep point, n_jobs at a time.
-# Each job runs with num_threads=1 (the fastest setting on a 2-core machine).
+# With n_jobs 2 on a 2-core machine, give each job num_threads=1 (the default 2 is for one job alone).
 _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
 n_jobs: 2
 backend: loky
