@@ -10,7 +10,7 @@ is put next to the planner's optimum under the same rules.
     python scripts/bench_train.py --scenarios parking_1v parking_2v --seeds 0
     python scripts/bench_train.py --seeds 1 -- env=pettingzoo     # extra cr-train overrides after --
     python scripts/bench_train.py --compare-replay /tmp/cr_old    # TorchRL's replay vs an older checkout
-    python scripts/bench_train.py --suite lots/ --seeds 0          # every lot of a cr-lots folder (issue 11)
+    python scripts/bench_train.py --suite lots/ --max-lots 6       # the lots of a cr-lots folder (issue 11)
 
 Targets. Issue 12: parking_4v, seeds 0-4, mean best makespan <= 8 (optimum 7), every seed done within
 6 minutes on the project's 2-core CPU. Issue 11 (``--suite``, at least 6 generated lots of 3-4 cars plus
@@ -293,42 +293,67 @@ def optimise(strategies: Path, out: Path, timeout: float, opt_args: list[str]) -
 
 
 def run_suite(folder: Path, out: Path, seed: int, timeout: float, planner_budget: float, opt_args: list[str],
-              baseline: str | None, extra: list[str]) -> tuple[str, bool]:
+              baseline: str | None, extra: list[str], max_lots: int | None = None) -> tuple[str, bool]:
     """Every lot of a cr-lots folder (and ``baseline`` first): the default preset trained from scratch,
-    its rollout against the planner's optimum under the same rules, then cr-opt and its verification."""
+    its rollout against the planner's optimum under the same rules, then cr-opt and its verification.
+    As in bench_suite.py, a lot is kept only where the planner finds a plan (the optimum is planned before
+    training); ``max_lots``: stop after that many kept lots besides the baseline."""
     index_file = folder / "index.json"
     if not index_file.exists():
         raise SystemExit(f"bench_train: error: {index_file}: no such file (fix: give a folder written by cr-lots)")
     index = json.loads(index_file.read_text())
     lots = ([baseline] if baseline else []) + [str((folder / e["file"]).resolve()) for e in index["lots"]]
-    rows = []
+    out.mkdir(parents=True, exist_ok=True)
+    rows, skipped = [], []
     for sc in lots:
+        if max_lots is not None and len(rows) >= max_lots + (1 if baseline else 0):
+            break
+        best, status = optimum(sc, planner_budget, "body")  # the default preset's rules
+        if best is None:
+            print(f"{Path(sc).stem}: no plan under the body rules ({status}), skipped", flush=True)
+            skipped.append(f"{Path(sc).stem} ({status})")
+            continue
         row = run_one(sc, seed, out, timeout, extra)
         row["cars"] = len(load_scenario_cars(sc))
-        row["optimum"], row["planner"] = optimum(sc, planner_budget, row.get("rules", "body"))
+        row["optimum"], row["planner"] = ((best, status) if row.get("rules", "body") == "body"
+                                          else optimum(sc, planner_budget, row["rules"]))
         if row.get("strategies") and row.get("complete"):
             row.update(optimise(Path(row["strategies"]), out / f"{row['scenario']}_opt", timeout, opt_args))
         rows.append(row)
         (out / "suite.json").write_text(json.dumps(rows, indent=1))
-    lines = [f"bench_train --suite {folder} (cr-lots seed {index.get('seed')}): default preset, seed {seed}; "
-             f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end",
-             "| lot | cars | solved | train wall-clock s | agent-steps | rollout makespan | optimum (same rules) | "
-             "ratio | cr-opt status | verified | cr-opt s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    header = (f"bench_train --suite {folder} (cr-lots seed {index.get('seed')}): default preset, seed {seed}; "
+              f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end")
+    return suite_table(rows, header, skipped)
+
+
+def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()) -> tuple[str, bool]:
+    """The suite's markdown table and summary line, and whether every target is met: every lot solved with
+    its whole training run within 15 min, the mean rollout/optimum makespan ratio <= 1.25, every rollout
+    optimised and verified."""
+    lines = [header,
+             "| lot | cars | solved | first solve s (frames) | train wall-clock s | agent-steps | rollout makespan | "
+             "optimum (same rules) | ratio | cr-opt status | verified | cr-opt s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     ratios = []
     for r in rows:
         ratio = r["makespan"] / r["optimum"] if r.get("complete") and r.get("optimum") else None
         if ratio is not None:
             ratios.append(ratio)
-        lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {r['wall_s']:.0f} | "
-                     f"{fmt(r.get('agent_steps'), ',')} | {fmt(r.get('makespan'))} | {fmt(r['optimum'])} "
-                     f"({r['planner']}) | {fmt(ratio, '.2f')} | {r.get('opt_status', '-')} | "
+        first = (f"{r['first_s']:.0f} ({r['first_frames']:,})" if r.get("first_s") is not None
+                 and r.get("first_frames") is not None else "-")
+        lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {first} | "
+                     f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | {fmt(r.get('makespan'))} | "
+                     f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {r.get('opt_status', '-')} | "
                      f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")
     ok_time = all(r["wall_s"] <= 900 for r in rows)
-    ok = all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) and bool(ratios) \
-        and statistics.mean(ratios) <= 1.25
+    mean_ratio = statistics.mean(ratios) if ratios else None
+    ok = bool(rows) and all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) \
+        and len(ratios) == len(rows) and mean_ratio <= 1.25
     lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, every lot within 15 min: {ok_time}; "
-                 f"mean makespan ratio {fmt(statistics.mean(ratios) if ratios else None, '.3f')} (target <= 1.25); "
+                 f"mean makespan ratio {fmt(mean_ratio, '.3f')} over {len(ratios)} complete rollouts (target <= 1.25); "
                  f"{sum(bool(r.get('verified')) for r in rows)}/{len(rows)} optimised and verified")
+    if skipped:
+        lines.append(f"skipped (no plan): {', '.join(skipped)}")
     return "\n".join(lines), ok
 
 
@@ -353,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: every lot of a cr-lots folder (parking_4v first): train (first --seeds entry), "
                          "cr-rollout, the planner's optimum under the same rules, cr-opt solve, verification")
     ap.add_argument("--no-baseline", action="store_true", help="--suite: leave parking_4v out")
+    ap.add_argument("--max-lots", type=int, default=None, metavar="N",
+                    help="--suite: stop after N lots with a plan (besides parking_4v)")
     ap.add_argument("--opt", nargs="*", default=[], metavar="ARG", help="--suite: extra cr-opt solve arguments")
     ap.add_argument("--max-minutes", type=float, default=None,
                     help="wall-clock cap of each training loop (train.max_minutes; default 5.5, with --suite 14.5; "
@@ -374,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.suite:
         table, ok = run_suite(args.suite, out, args.seeds[0], args.timeout, args.planner_budget, args.opt,
-                              None if args.no_baseline else "parking_4v", args.extra)
+                              None if args.no_baseline else "parking_4v", args.extra, args.max_lots)
         print("\n" + table)
         (out / "suite.md").write_text(table + "\n")
         print(f"\nwrote {out / 'suite.md'}")

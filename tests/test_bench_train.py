@@ -1,0 +1,82 @@
+"""scripts/bench_train.py --suite: which lots it trains on, and what its table and verdict say.
+
+Training, the planner and cr-opt are replaced by stand-ins here (the real run is a benchmark of hours): what
+is tested is the suite's own bookkeeping, i.e. lots without a plan skipped and named, ``--max-lots``, the
+targets' verdict.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bench_train.py"
+
+
+@pytest.fixture()
+def bench(monkeypatch):
+    spec = importlib.util.spec_from_file_location("bench_train_under_test", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    trained: list[str] = []
+    optima = {"parking_4v": 7, "lot_a": 10, "lot_b": None, "lot_c": 8, "lot_d": 9}
+    makespans = {"parking_4v": 7, "lot_a": 12, "lot_c": 8, "lot_d": 9}
+
+    def run_one(sc, seed, out, timeout, extra):
+        name = Path(sc).stem
+        trained.append(name)
+        return {"scenario": name, "seed": seed, "wall_s": 300.0, "solved": True, "rules": "body",
+                "first_s": 120.0, "first_frames": 50_000, "agent_steps": 123_456, "makespan": makespans[name],
+                "complete": True, "strategies": f"/x/{name}.json"}
+
+    def optimum(sc, budget, rules):
+        best = optima[Path(sc).stem]
+        return best, ("optimal" if best is not None else "infeasible")
+
+    monkeypatch.setattr(mod, "run_one", run_one)
+    monkeypatch.setattr(mod, "optimum", optimum)
+    monkeypatch.setattr(mod, "optimise", lambda *a: {"opt_status": "solved", "verified": True, "opt_s": 20.0})
+    monkeypatch.setattr(mod, "load_scenario_cars", lambda sc: [0, 1, 2])
+    return mod, trained
+
+
+def _lots(tmp_path: Path) -> Path:
+    folder = tmp_path / "lots"
+    folder.mkdir()
+    index = {"format": "cr-lots/1", "seed": 5,
+             "lots": [{"file": f"{n}.yaml", "name": n} for n in ("lot_a", "lot_b", "lot_c", "lot_d")]}
+    (folder / "index.json").write_text(json.dumps(index))
+    return folder
+
+
+def test_lots_without_a_plan_are_skipped_and_named(bench, tmp_path):
+    mod, trained = bench
+    table, ok = mod.run_suite(_lots(tmp_path), tmp_path / "out", 0, 60, 10, [], "parking_4v", [])
+    assert trained == ["parking_4v", "lot_a", "lot_c", "lot_d"]  # lot_b has no plan: never trained
+    assert "skipped (no plan): lot_b (infeasible)" in table
+    assert "| lot_a | 3 | yes | 120 (50,000) | 300 |" in table and "| 1.20 |" in table
+    assert "4/4 solved" in table and "mean makespan ratio 1.050 over 4 complete rollouts" in table
+    assert ok  # mean ratio (1 + 1.2 + 1 + 1) / 4 <= 1.25, all verified, all within 15 min
+    rows = json.loads((tmp_path / "out" / "suite.json").read_text())
+    assert [r["scenario"] for r in rows] == trained  # written lot by lot
+
+
+def test_max_lots_counts_kept_lots_besides_the_baseline(bench, tmp_path):
+    mod, trained = bench
+    mod.run_suite(_lots(tmp_path), tmp_path / "out", 0, 60, 10, [], "parking_4v", [], max_lots=2)
+    assert trained == ["parking_4v", "lot_a", "lot_c"]
+
+
+def test_the_verdict_fails_on_any_missed_target(bench):
+    mod, _ = bench
+    good = {"scenario": "x", "cars": 3, "solved": True, "wall_s": 300.0, "makespan": 8, "optimum": 8,
+            "planner": "optimal", "complete": True, "verified": True}
+    assert mod.suite_table([good], "h")[1]
+    for bad in ({"wall_s": 901.0}, {"verified": False}, {"solved": False}, {"makespan": 13},
+                {"complete": False}):
+        table, ok = mod.suite_table([good, {**good, **bad}], "h")
+        assert not ok, bad
+    assert not mod.suite_table([], "h")[1]
