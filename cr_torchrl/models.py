@@ -110,6 +110,9 @@ class SharedCNN(nn.Module):
         self.out = nn.Linear(d, n_actions)
         self.value = nn.Linear(d, 1) if dueling else None
         self.in_shape = tuple(in_shape)
+        # the decoder's output, one class per cell: what the replay buffer stores (see encode)
+        self.cell_shape = ((in_shape[1] // self.decoder.ppc, in_shape[2] // self.decoder.ppc)
+                           if self.decoder is not None else None)
         first = self.features[0]
         # a 1 x 1 conv on the decoder's one-hot classes, computed as a scattered one-hot times the weight (a
         # matmul): the same function and parameters as the conv (and as an embedding lookup), 1.3x faster per
@@ -122,19 +125,41 @@ class SharedCNN(nn.Module):
             return self.decoder(x)
         return x.float().div_(255.0)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """What to store for ``obs`` ``[..., 3, H, W]``: with the decoder, its cell classes ``[..., h, w]`` uint8
+        (the fixed first layer applied once, at storage: 12x less memory than the image, and no decoding
+        per gradient step); without it, the image. ``forward`` takes either."""
+        if self.decoder is None:
+            return obs
         lead = obs.shape[:-3]
-        x = obs.reshape(-1, *obs.shape[-3:])
-        if self.lookup:
+        cls = self.decoder.classes_of(obs.reshape(-1, *obs.shape[-3:]))
+        return cls.to(torch.uint8).reshape(*lead, *cls.shape[-2:])
+
+    def _is_cells(self, obs: torch.Tensor) -> bool:
+        # unambiguous: an image's last two dims are ppc >= 2 times the cell grid's
+        return self.cell_shape is not None and tuple(obs.shape[-2:]) == self.cell_shape
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``obs``: uint8 images ``[..., 3, H, W]``, or (with the decoder) their cell classes ``[..., h, w]``
+        from :meth:`encode`; returns the action values ``[..., n_actions]``."""
+        if self._is_cells(obs):
+            lead = obs.shape[:-2]
+            cls = obs.reshape(-1, *obs.shape[-2:]).to(torch.int64)
+        else:
+            lead = obs.shape[:-3]
+            x = obs.reshape(-1, *obs.shape[-3:])
+            cls = self.decoder.classes_of(x) if self.decoder is not None else None
+        if cls is None:
+            feat = self.features(x.float().div_(255.0))
+        elif self.lookup:
             conv = self.features[0]
-            cls = self.decoder.classes_of(x)  # [B, h, w]
             b, hh, ww = cls.shape
             w = conv.weight[:, :, 0, 0]  # [C_out, classes]
             onehot = torch.zeros(b * hh * ww, w.shape[1], dtype=w.dtype).scatter_(1, cls.reshape(-1, 1), 1.0)
             y = nn.functional.linear(onehot, w, conv.bias).view(b, hh, ww, -1).permute(0, 3, 1, 2)
             feat = self.features[1:](y)
         else:
-            feat = self.features(self._prep(x))
+            feat = self.features(nn.functional.one_hot(cls, self.decoder.n_out).permute(0, 3, 1, 2).float())
         h = self.head(feat)
         q = self.out(h)
         if self.value is not None:

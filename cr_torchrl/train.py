@@ -37,6 +37,7 @@ import math
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -114,8 +115,12 @@ def linear(start: float, end: float, frac: float) -> float:
     return start + (end - start) * frac
 
 
-def nstep_car_transitions(data: TensorDict, n_steps: int, gamma: float) -> TensorDict:
+def nstep_car_transitions(data: TensorDict, n_steps: int, gamma: float,
+                          encode: Callable[[torch.Tensor], torch.Tensor] | None = None) -> TensorDict:
     """Per-car transitions of a collected batch ``[N, T]`` with n-step returns.
+
+    ``encode``: what is stored of each observation (``SharedCNN.encode``: its cell classes); default the
+    image itself.
 
     For the car at (env e, step t) the return sums gamma^k r_{t+k} for k < m, where m stops at n, at the
     car's own done (arrival or truncation, inclusive) and at the end of the batch; the bootstrap is the
@@ -152,10 +157,11 @@ def nstep_car_transitions(data: TensorDict, n_steps: int, gamma: float) -> Tenso
     tl = last[sel]
     next_obs = nxt.get((GROUP, "observation"))
     M = e.numel()
+    encode = encode or (lambda x: x)
     out = TensorDict({
-        GROUP: {"observation": obs[e, t, c], "action": action[e, t, c],
+        GROUP: {"observation": encode(obs[e, t, c]), "action": action[e, t, c],
                 "mask": torch.ones(M, dtype=torch.bool), "steps_to_next_obs": m[sel].unsqueeze(-1)},
-        "next": {GROUP: {"observation": next_obs[e, tl, c], "reward": R[sel].unsqueeze(-1).float(),
+        "next": {GROUP: {"observation": encode(next_obs[e, tl, c]), "reward": R[sel].unsqueeze(-1).float(),
                          "done": done[e, tl, c].unsqueeze(-1), "terminated": term[e, tl, c].unsqueeze(-1)}},
     }, batch_size=[M])
     amask = data.get((GROUP, "action_mask"), None)
@@ -584,7 +590,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                 qv = data.get((GROUP, "chosen_action_value"), None)
                 if qv is not None and new:
                     last_q = float(qv.reshape(mask.shape)[mask].mean())
-                rb.extend(nstep_car_transitions(data, n_steps, gamma))
+                rb.extend(nstep_car_transitions(data, n_steps, gamma, net.encode))
 
                 if S.frames >= init_random and len(rb) >= batch_size:
                     S.update_credit += float(cfg.optim.replay_ratio) * new / batch_size

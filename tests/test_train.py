@@ -293,6 +293,8 @@ def test_checkpoint_and_resume(tmp_path):
     buf = st["buffer"]  # TorchRL's own state_dict: storage, sampler (sum tree), writer, generator
     assert set(buf) >= {"_storage", "_sampler", "_writer", "_rng"} and "_sum_tree" in buf["_sampler"]
     assert buf["_storage"]["_len"] == st["agent_steps"]
+    stored = buf["_storage"]["_storage"]["agents.observation"]  # the cell classes (SharedCNN.encode)
+    assert stored.dtype == torch.uint8 and tuple(stored.shape[1:]) == (14, 14)  # parking_1v: 14 x 14 cells
     second = cli(f"resume={tmp_path}/a", "collector.total_frames=512", f"hydra.run.dir={tmp_path}/b")
     assert second.returncode == 0, second.stderr[-3000:]
     assert "resuming" in second.stdout and "at frame 256" in second.stdout

@@ -62,6 +62,36 @@ def test_lookup_equals_the_one_hot_conv():
     assert torch.allclose(g1, g2, atol=1e-5)
 
 
+@pytest.mark.parametrize("kernels,strides,paddings", [([1, 3], [1, 2], [0, 1]), ([3, 3], [1, 2], [1, 1])])
+def test_stored_cell_classes_give_the_images_values(kernels, strides, paddings):
+    """The replay buffer stores ``encode(obs)``, the decoder's cell classes (uint8, 12x smaller than the
+    28 x 28 image): the net gives them the same action values and gradients as the images, with the 1 x 1
+    lookup and with a first conv that is not one."""
+    cfg = {"name": "small", "channels": [16, 32], "kernels": kernels, "strides": strides, "paddings": paddings,
+           "hidden": [32], "dueling": False, "legal_actions": True, "decode_cells": True}
+    net = build_qnet(cfg, (3, 28, 28), ppc=2)
+    core, rend = build_core("parking_4v", EnvOptions(pixels_per_cell=2))
+    obs = torch.from_numpy(rend.render(core.reset(3)))  # [3, 4, 3, 28, 28]
+    cells = net.encode(obs)
+    assert cells.shape == (3, 4, 14, 14) and cells.dtype == torch.uint8
+    assert obs.numel() / cells.numel() == 12
+    q_img, q_cells = net(obs), net(cells)
+    assert torch.equal(q_img, q_cells)
+    first = net.features[0].weight
+    g1 = torch.autograd.grad(q_img.sum(), first)[0]
+    g2 = torch.autograd.grad(q_cells.sum(), first)[0]
+    assert torch.allclose(g1, g2)
+    assert len(set(cells.unique().tolist())) > 3  # walls, free cells, cars and goals are told apart
+
+
+def test_without_the_decoder_the_image_is_stored():
+    cfg = {"name": "small", "channels": [8], "kernels": [2], "strides": [2], "paddings": [0],
+           "hidden": [16], "dueling": False, "legal_actions": True, "decode_cells": False}
+    net = build_qnet(cfg, (3, 28, 28), ppc=2)
+    x = torch.randint(0, 255, (2, 3, 28, 28), dtype=torch.uint8)
+    assert net.encode(x) is x and net(x).shape == (2, 7)
+
+
 # --- the legal-move mask under the body rules ---------------------------------------------------------------
 # turning FR from (0,1)/(0,0) ends diagonally beside the wall cell (0,2): the nominal body is 0.9 m inside the
 # obstacle derived from that wall; no wall refuses the move and (1,1) is free, so only the body rules refuse it
