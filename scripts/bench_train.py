@@ -22,7 +22,9 @@ Wall-clock is the whole cr-train process (start-up included); run it under the s
 Each training run is capped by ``--max-minutes`` (cr-train's ``train.max_minutes``, the loop's wall-clock):
 by default 5.5 minutes per seed (the 6-minute target less the process start-up and the final save) and
 14.5 minutes per lot with ``--suite``; a run the cap stops ends cleanly (``stopped: time budget``) with its
-best evaluated policy, which is what its row reports. ``--max-minutes 0`` runs uncapped.
+best evaluated policy, which is what its row reports. ``--max-minutes 0`` runs uncapped. With ``--suite`` the
+preset's frame budget (600,000 frames, which a 3-car lot reaches in about 8 minutes) is lifted, so that
+each lot gets the 15 minutes of the target.
 """
 
 from __future__ import annotations
@@ -391,6 +393,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--max-minutes: must be >= 0, got {cap}")
     if cap > 0 and not args.compare_replay:
         args.extra = [f"train.max_minutes={cap}", *args.extra]
+    if args.suite:  # only the time cap and train.stop end a lot's run, not the preset's frame budget
+        args.extra = ["collector.total_frames=1000000000", "collector.max_agent_steps=null", *args.extra]
     out = args.out or REPO / "outputs" / "bench_train" / time.strftime("%Y-%m-%d_%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)
     if args.compare_replay:
