@@ -9,7 +9,8 @@ Two shapes are configured (``model=small``, the default, and ``model=nature``; f
 ``cr_torchrl/config.py``, ModelConfig):
 
 * ``small``: the fixed cell decoder (one-hot object class per grid cell), a 1 x 1 convolution per cell, a
-  3 x 3 / stride-2 convolution, then an MLP head. About 10k car-samples/s of training on one CPU thread.
+  3 x 3 / stride-2 convolution, then an MLP head. One gradient step on 256 car-samples took about 43 ms on
+  one CPU thread and 25 ms on two (2-core machine, 2026-12-17).
 * ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
   strides, Linear 512), the paper's network.
 """
