@@ -83,6 +83,23 @@ def test_stop_reward_and_distance_metrics():
     assert res.reward[0, 0] == pytest.approx(R.time + R.stop + R.distance * 4.0)
 
 
+def test_path_distance_counts_the_moves_around_the_walls():
+    # a U: the goal is above the start, behind a wall; the way round is east, up the right end, west
+    rows = ["......", "#####.", "......"]
+    cars = [((1, 0), (0, 0), (0, 2), (1, 2))]
+    frob, path = make(rows, cars), make(rows, cars, rewards=Rewards(metric="path"))
+    s0 = path.reset()
+    assert path.distance(s0.front, s0.back)[0, 0] == 11  # the BFS: 11 moves round the wall
+    res_f, res_p = step(frob, frob.reset(), [F]), step(path, s0, [F])
+    # the first move east: further from the goal in a straight line, one move nearer along the way
+    assert frob.distance(res_f.state.front, res_f.state.back)[0, 0] > frob.distance(s0.front, s0.back)[0, 0]
+    assert res_p.reward[0, 0] == pytest.approx(R.time + R.distance * 10)
+    # arriving: the distance term is 0, as under the other metrics
+    line = make(["......"], [((4, 0), (3, 0), (5, 0), (4, 0))], rewards=Rewards(metric="path"))
+    res = step(line, line.reset(), [F])
+    assert res.terminated[0, 0] and res.reward[0, 0] == pytest.approx(R.time + R.goal)
+
+
 def test_vehicle_collision_bounces_both():
     # two cars drive head-on into the same free cell
     core = make(["....."], [((1, 0), (0, 0), (4, 0), (3, 0)), ((3, 0), (4, 0), (1, 0), (0, 0))])

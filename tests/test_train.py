@@ -18,7 +18,7 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
-from cr_torchrl.config import ConfigError, TrainConfig, register_configs, validate
+from cr_torchrl.config import ConfigError, TrainConfig, env_options, register_configs, validate
 from cr_torchrl.train import CONF_DIR, eval_rank, makespan_lower_bound, train
 
 REPO = Path(__file__).resolve().parent.parent
@@ -63,6 +63,13 @@ def test_smoke_each_backend(tmp_path, backend):
     assert json.loads((tmp_path / "result.json").read_text())["frames"] == res["frames"]
     meta = torch.load(tmp_path / "policy.pt", weights_only=False)["meta"]
     assert meta["legal_actions"] and meta["legal_body"]  # the policy file says which mask it was trained with
+
+
+def test_reward_group_path_reaches_the_env():
+    cfg = cfg_of("reward=path")
+    validate(cfg)
+    opts = env_options(cfg)
+    assert opts.rewards.metric == "path" and opts.rewards.collision == -1000.0  # the paper's weights kept
 
 
 def test_paper_preset_smoke(tmp_path):

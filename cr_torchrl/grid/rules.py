@@ -19,7 +19,9 @@ Rules (shared/reference/parking_4v.md, section 3), per step, for every car that 
    one that now collides also bounces back, without penalty. The pass is not repeated. A car that reached
    its goal and is bounced here loses the arrival.
 5. Every car gets ``r_d * d(s, eta)`` after the bounces (``frobenius``: the paper; ``center``: the distance
-   between the midpoints of the front and back cells, as in the authors' code).
+   between the midpoints of the front and back cells, as in the authors' code; ``path``: the fewest moves
+   that take the car alone from its pose to its goal under these rules, the planner's BFS, so that a car
+   in a dead end or facing the wrong way is not pulled straight at its goal through the walls).
 6. The episode truncates after ``max_steps`` steps.
 7. A car that arrived under ``leave`` disappears; under ``stay`` it remains an obstacle.
 
@@ -76,7 +78,7 @@ _HEADING_LUT = np.full((3, 3), -1, dtype=np.int64)
 for _k, (_dx, _dy) in enumerate(DIRS):
     _HEADING_LUT[_dx + 1, _dy + 1] = _k
 
-DISTANCES = ("frobenius", "center")
+DISTANCES = ("frobenius", "center", "path")
 RULES = ("plain", "body")
 
 
@@ -270,6 +272,7 @@ class GridCore:
         self._eye = np.eye(self.n, dtype=bool)
         self.tables = None
         self._alone_ok = self._close = self._start_pid = None
+        self._path = None  # [n, W, H, 8] the path metric's moves to the goal, built on first use
         if self.rules.bodies:
             self._build_body_lookups()
 
@@ -403,12 +406,37 @@ class GridCore:
         return out
 
     def distance(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+        """[B, n] d(s, eta) of the reward's metric, for the cells (front, back) [B, n, 2] of every car."""
+        if self.rewards.metric == "path":
+            if self._path is None:
+                self._path = self._path_table()
+            h = heading_index(front, back)
+            d = self._path[np.arange(self.n), back[..., 0], back[..., 1], h]
+            return np.where(self.at_goal(front, back), 0.0, d)
         if self.rewards.metric == "frobenius":
             d2 = ((front - self.goal_front) ** 2).sum(-1) + ((back - self.goal_back) ** 2).sum(-1)
             return np.sqrt(d2)
         mid = (front + back) / 2.0
         gmid = (self.goal_front + self.goal_back) / 2.0
         return np.sqrt(((mid - gmid) ** 2).sum(-1))
+
+    def _path_table(self) -> np.ndarray:
+        """[n, W, H, 8] (back cell, heading) -> the car's fewest single-car moves to arrival (the planner's
+        BFS through this core); a pose from which the car cannot arrive alone counts one more than the
+        farthest pose that can."""
+        from cr_torchrl.planner.heuristics import UNREACHABLE, car_moves, pose_table
+
+        # the BFS steps a copy of this core; under its own metric that copy would build this table again
+        core = GridCore(self.scenario, replace(self.rewards, metric="frobenius"), self.max_steps, self.rules)
+        table = pose_table(core)
+        out = np.zeros((self.n, self.W, self.H, 8), dtype=np.float64)
+        for i in range(self.n):
+            dist = car_moves(core, table, i).dist.astype(np.float64)
+            reach = dist < UNREACHABLE
+            dist[~reach] = (dist[reach].max() + 1.0) if reach.any() else 0.0
+            h = heading_index(table.front, table.back)
+            out[i, table.back[:, 0], table.back[:, 1], h] = dist
+        return out
 
     def present(self, done: np.ndarray) -> np.ndarray:
         """[B, n]: the cars on the map, given which have arrived (the stay/leave rule of the scenario)."""

@@ -70,7 +70,9 @@ def pose_table(core: GridCore) -> PoseTable:
 def single_car_core(core: GridCore, car: int) -> GridCore:
     """The same rules with only car ``car`` on the map (the body tables come from the cache)."""
     sc = core.scenario
-    return GridCore(replace(sc, vehicles=(sc.vehicles[car],)), rewards=core.rewards, max_steps=core.max_steps,
+    # the rewards are not read from these steps; the path metric would only build its BFS tables again
+    rewards = replace(core.rewards, metric="frobenius")
+    return GridCore(replace(sc, vehicles=(sc.vehicles[car],)), rewards=rewards, max_steps=core.max_steps,
                     rules=core.rules)
 
 
