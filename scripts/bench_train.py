@@ -323,8 +323,9 @@ def run_suite(folder: Path, out: Path, seed: int, timeout: float, planner_budget
             row.update(optimise(Path(row["strategies"]), out / f"{row['scenario']}_opt", timeout, opt_args))
         rows.append(row)
         (out / "suite.json").write_text(json.dumps(rows, indent=1))
-    header = (f"bench_train --suite {folder} (cr-lots seed {index.get('seed')}): default preset, seed {seed}; "
-              f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end")
+    header = (f"bench_train --suite {folder} (cr-lots seed {index.get('seed')}): default preset, seed {seed}, "
+              f"cr-train overrides: {' '.join(extra) or 'none'}; {os.cpu_count()} CPUs, "
+              f"load {os.getloadavg()[0]:.1f} at the end")
     return suite_table(rows, header, skipped)
 
 
