@@ -344,15 +344,16 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
             ratios.append(ratio)
         first = (f"{r['first_s']:.0f} ({r['first_frames']:,})" if r.get("first_s") is not None
                  and r.get("first_frames") is not None else "-")
+        rollout = fmt(r.get("makespan")) + ("" if r.get("complete") or r.get("makespan") is None else " (incomplete)")
         lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {first} | "
-                     f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | {fmt(r.get('makespan'))} | "
+                     f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | {rollout} | "
                      f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {r.get('opt_status', '-')} | "
                      f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")
-    ok_time = all(r["wall_s"] <= 900 for r in rows)
+    ok_time = all(r["solved"] and r["wall_s"] <= 900 for r in rows)
     mean_ratio = statistics.mean(ratios) if ratios else None
     ok = bool(rows) and all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) \
         and len(ratios) == len(rows) and mean_ratio <= 1.25
-    lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, every lot within 15 min: {ok_time}; "
+    lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, every lot solved within 15 min: {'yes' if ok_time else 'no'}; "
                  f"mean makespan ratio {fmt(mean_ratio, '.3f')} over {len(ratios)} complete rollouts (target <= 1.25); "
                  f"{sum(bool(r.get('verified')) for r in rows)}/{len(rows)} optimised and verified")
     if skipped:

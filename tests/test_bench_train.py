@@ -80,3 +80,12 @@ def test_the_verdict_fails_on_any_missed_target(bench):
         table, ok = mod.suite_table([good, {**good, **bad}], "h")
         assert not ok, bad
     assert not mod.suite_table([], "h")[1]
+
+
+def test_an_unsolved_lot_reads_as_such(bench):
+    mod, _ = bench
+    row = {"scenario": "x", "cars": 3, "solved": False, "wall_s": 870.0, "makespan": 13, "optimum": 10,
+           "planner": "optimal", "complete": False, "verified": False}
+    table, ok = mod.suite_table([row], "h")
+    assert "| 13 (incomplete) |" in table  # the arrived cars' makespan, not a strategy's
+    assert "every lot solved within 15 min: no" in table and not ok
