@@ -79,6 +79,16 @@ def replay_check(path: Path, rules: str) -> str:
         return f"error: {e}"
 
 
+def replay_label(replay: str, complete: bool, collisions: int) -> str:
+    """The replay verdict, qualified where the rollout is not a solve: a bounced or unfinished rollout is
+    still a legal sequence of configurations, so a bare "ok" would read as a solve."""
+    if replay != "ok":
+        return replay
+    if not complete:
+        return "ok (incomplete)"
+    return f"ok ({collisions} collision{'s' if collisions != 1 else ''})" if collisions else "ok"
+
+
 def train_cmd(scenario: str, seed: int, run_dir: Path, extra: list[str], python: str = sys.executable) -> list[str]:
     return [python, "-m", "cr_torchrl.train", f"scenario={scenario}", f"seed={seed}", f"hydra.run.dir={run_dir}",
             "logger.progress=lines", *extra]
@@ -127,7 +137,7 @@ def run_one(scenario: str, seed: int, out: Path, timeout: float, extra: list[str
 
         st = load_strategies(strat)  # validates
         row.update(makespan=st.makespan, complete=st.complete, collisions=st.collisions, strategies=str(strat),
-                   replay=replay_check(strat, row["rules"]))
+                   replay=replay_label(replay_check(strat, row["rules"]), st.complete, st.collisions))
     return row
 
 

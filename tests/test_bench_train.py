@@ -89,3 +89,11 @@ def test_an_unsolved_lot_reads_as_such(bench):
     table, ok = mod.suite_table([row], "h")
     assert "| 13 (incomplete) |" in table  # the arrived cars' makespan, not a strategy's
     assert "every lot solved within 15 min: no" in table and not ok
+
+
+def test_the_replay_column_does_not_read_as_a_solve_for_a_failed_rollout(bench):
+    mod, _ = bench
+    assert mod.replay_label("ok", True, 0) == "ok"
+    assert mod.replay_label("ok", False, 0) == "ok (incomplete)"
+    assert mod.replay_label("ok", True, 1) == "ok (1 collision)"
+    assert mod.replay_label("FAIL", False, 0) == "FAIL"
