@@ -111,7 +111,7 @@ def _masked_env(rules: str, body: bool = True):
 
     from cr_torchrl.envs.batched import BatchedParkingEnv
     from cr_torchrl.models import LegalActions
-    from tests.grid_helpers import small_scenario
+    from grid_helpers import small_scenario
 
     env = BatchedParkingEnv(small_scenario(_ROWS, _CARS), num_envs=1,
                             options=EnvOptions(pixels_per_cell=2, rules=rules))
@@ -159,7 +159,7 @@ def test_body_mask_is_the_car_alone_rule_everywhere_and_a_no_op_under_plain():
 
     from cr_torchrl.grid.rules import DIRS
     from cr_torchrl.models import legal_actions
-    from tests.grid_helpers import small_scenario
+    from grid_helpers import small_scenario
 
     for sc in ("parking_4v", small_scenario(_ROWS, _CARS)):
         for rules in ("plain", "body"):
