@@ -363,7 +363,8 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
     mean_ratio = statistics.mean(ratios) if ratios else None
     ok = bool(rows) and all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) \
         and len(ratios) == len(rows) and mean_ratio <= 1.25
-    lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, every lot solved within 15 min: {'yes' if ok_time else 'no'}; "
+    lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, "
+                 f"every lot solved within 15 min: {'yes' if ok_time else 'no'}; "
                  f"mean makespan ratio {fmt(mean_ratio, '.3f')} over {len(ratios)} complete rollouts (target <= 1.25); "
                  f"{sum(bool(r.get('verified')) for r in rows)}/{len(rows)} optimised and verified")
     if skipped:

@@ -107,11 +107,11 @@ class _PrefersFR(torch.nn.Module):
 
 
 def _masked_env(rules: str, body: bool = True):
+    from grid_helpers import small_scenario
     from torchrl.envs import TransformedEnv
 
     from cr_torchrl.envs.batched import BatchedParkingEnv
     from cr_torchrl.models import LegalActions
-    from grid_helpers import small_scenario
 
     env = BatchedParkingEnv(small_scenario(_ROWS, _CARS), num_envs=1,
                             options=EnvOptions(pixels_per_cell=2, rules=rules))
@@ -156,10 +156,10 @@ def test_body_mask_is_the_car_alone_rule_everywhere_and_a_no_op_under_plain():
     walls-only mask minus exactly the moves the core refuses for the car alone; under plain it is the
     walls-only mask (nothing changes)."""
     import numpy as np
+    from grid_helpers import small_scenario
 
     from cr_torchrl.grid.rules import DIRS
     from cr_torchrl.models import legal_actions
-    from grid_helpers import small_scenario
 
     for sc in ("parking_4v", small_scenario(_ROWS, _CARS)):
         for rules in ("plain", "body"):
