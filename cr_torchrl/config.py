@@ -62,6 +62,9 @@ class EnvConfig:
     obstacle_clearance: float | None = BODY.obstacle_clearance
     move_clearance: float | None = BODY.move_clearance  # the body swept along each move (null: no move check)
     move_check: str = BODY.move_check  # the moves the move check covers (all, reverse, start)
+    # training only: each car's chance to start an episode at a random pose from which it can arrive alone
+    # (exploring starts, cr_torchrl/envs/starts.py); evaluation and cr-rollout start at the scenario's start
+    random_start: float = 0.0
 
 
 def _schema_of(cls: type, name: str, **defaults: Any) -> type:
@@ -287,6 +290,7 @@ def validate(cfg: DictConfig | dict, source: str | None = None) -> None:
             raise _fail(f"env.{k}", f"{e}", "give a distance in metres, or null to switch the check off",
                         source) from None
     positive("env.num_envs", integer=True)
+    unit("env.random_start")
     check("env.pixels_per_cell", get("env.pixels_per_cell") >= 2, "must be at least 2",
           "use 2 (28 x 28 observations) or more; 10 gives the paper's 140 x 140")
     positive("env.max_steps", integer=True)
@@ -382,7 +386,7 @@ def env_options(cfg: DictConfig, eval: bool = False):
         arrival = tuple(arrival)
     return EnvOptions(rewards=rewards, max_steps=int(cfg.env.eval_max_steps if eval else cfg.env.max_steps),
                       arrival=arrival, pixels_per_cell=int(cfg.env.pixels_per_cell), channels_first=True,
-                      **rule_options(cfg))
+                      random_start=0.0 if eval else float(cfg.env.random_start), **rule_options(cfg))
 
 
 RULE_KEYS = ("rules", "body_clearance", "obstacle_clearance", "move_clearance", "move_check")

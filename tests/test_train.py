@@ -152,6 +152,7 @@ def test_config_files_hold_only_what_differs_from_the_dataclasses():
     ("train.stop=forever", "train.stop"), ("buffer.storage=disk", "buffer.storage"),
     ("+reward.colision=-1", "reward.colision"), ("+foo=1", "foo"), ("env.rules=strict", "env.rules"),
     ("env.body_clearance=-0.1", "env.body_clearance"), ("train.max_minutes=0", "train.max_minutes"),
+    ("env.random_start=1.5", "env.random_start"),
 ])
 def test_bad_values_and_unknown_keys_refused(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as e:

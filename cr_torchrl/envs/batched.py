@@ -20,6 +20,7 @@ from torchrl.envs import EnvBase
 
 from cr_opt.scenario import Scenario
 from cr_torchrl.envs.options import EnvOptions, build_core
+from cr_torchrl.envs.starts import StartSampler
 from cr_torchrl.grid.rules import N_ACTIONS
 
 GROUP = "agents"
@@ -43,7 +44,8 @@ class BatchedParkingEnv(EnvBase):
         self.num_envs, self.n_agents = num_envs, self.core.n
         self.agent_names = [f"vehicle_{v.id}" for v in self.scenario.vehicles]
         self._make_specs()
-        self.gstate = self.core.reset(num_envs)
+        self.starts = StartSampler(self.core, self.options.random_start)
+        self.gstate = self.starts.reset(num_envs)
 
     @classmethod
     def like(cls, pz_env, num_envs: int, device: str | torch.device = "cpu") -> BatchedParkingEnv:
@@ -101,9 +103,9 @@ class BatchedParkingEnv(EnvBase):
             if r is not None:
                 which = r.reshape(N).cpu().numpy().astype(bool)
         if which.all():
-            self.gstate = self.core.reset(N)
+            self.gstate = self.starts.reset(N)
         else:
-            self.gstate.assign(which, self.core.reset(N))
+            self.gstate.assign(which, self.starts.reset(N))
         st = self.gstate
         obs = self.renderer.render(st)
         obs[st.done] = 0
@@ -137,8 +139,9 @@ class BatchedParkingEnv(EnvBase):
                           batch_size=(N,), device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
-        # The dynamics are deterministic; exploration noise is seeded by the policy.
-        return None
+        # The dynamics are deterministic; exploration noise is seeded by the policy, exploring starts here.
+        if seed is not None:
+            self.starts.seed(seed)
 
     # -- views ---------------------------------------------------------------------------------------
     def cells(self) -> tuple[np.ndarray, np.ndarray]:

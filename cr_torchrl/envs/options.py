@@ -28,11 +28,14 @@ class EnvOptions:
     obstacle_clearance: float | None = BODY.obstacle_clearance  # m, car to obstacle at the nominal poses
     move_clearance: float | None = BODY.move_clearance  # m, car swept along a move to obstacle (move check)
     move_check: str = BODY.move_check  # the moves the move check covers: all, or reverse
+    random_start: float = 0.0  # each car's chance to start an episode at a random pose (envs/starts.py)
 
     def __post_init__(self):
         if not isinstance(self.rules, Rules) and self.rules not in RULES:
             raise ValueError(f"rules: unknown value {self.rules!r}; use one of {RULES}")
         self.grid_rules()  # validates the clearances
+        if not 0.0 <= self.random_start <= 1.0:
+            raise ValueError(f"random_start must lie in [0, 1], got {self.random_start!r}")
 
     def grid_rules(self) -> Rules:
         """The core's rules: plain, or the body rules with these clearances."""

@@ -11,6 +11,7 @@ from pettingzoo import ParallelEnv
 
 from cr_opt.scenario import Scenario
 from cr_torchrl.envs.options import EnvOptions, build_core
+from cr_torchrl.envs.starts import StartSampler
 from cr_torchrl.grid.rules import N_ACTIONS, STOP, GridState
 
 
@@ -37,6 +38,7 @@ class ParkingEnv(ParallelEnv):
             raise TypeError("give either options= or keyword options, not both")
         self.core, self.renderer = build_core(scenario, self.options)
         self.scenario = self.core.scenario
+        self.starts = StartSampler(self.core, self.options.random_start)
         self.render_mode = render_mode
         self.possible_agents = [f"vehicle_{v.id}" for v in self.scenario.vehicles]
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -59,7 +61,8 @@ class ParkingEnv(ParallelEnv):
         if seed is not None:
             for i, a in enumerate(self.possible_agents):
                 self._action_spaces[a].seed(seed + i)
-        self.state_ = self.core.reset(1)
+            self.starts.seed(seed)
+        self.state_ = self.starts.reset(1)
         self.agents = list(self.possible_agents)
         obs = self.renderer.render(self.state_)[0]
         collided = np.zeros(self.core.n, dtype=bool)
