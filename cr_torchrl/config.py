@@ -63,8 +63,9 @@ class EnvConfig:
     move_clearance: float | None = BODY.move_clearance  # the body swept along each move (null: no move check)
     move_check: str = BODY.move_check  # the moves the move check covers (all, reverse, start)
     # training only: each car's chance to start an episode at a random pose from which it can arrive alone
-    # (exploring starts, cr_torchrl/envs/starts.py); evaluation and cr-rollout start at the scenario's start
-    random_start: float = 0.0
+    # (exploring starts, cr_torchrl/envs/starts.py); evaluation and cr-rollout start at the scenario's start.
+    # 0.5 solved both generated tuning lots that 0 left unsolved in 14.5 min (README, Measured performance)
+    random_start: float = 0.5
 
 
 def _schema_of(cls: type, name: str, **defaults: Any) -> type:

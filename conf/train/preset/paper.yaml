@@ -13,6 +13,7 @@ env:
   pixels_per_cell: 10
   num_envs: 24
   max_steps: 500
+  random_start: 0.0       # every episode at the scenario's start
 reward:
   scale: 1.0
 model:
