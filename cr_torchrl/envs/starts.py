@@ -36,9 +36,7 @@ class StartSampler:
 
         core = self.core
         table = pose_table(core)
-        alone = np.ones(table.size, dtype=bool)  # the obstacle rule of the pose itself
-        if core.tables is not None and core.rules.obstacle_clearance is not None:
-            alone = core.tables.obstacle[core._pose_id(table.front, table.back)] >= core.rules.obstacle_clearance
+        alone = ~core.too_near_obstacle(table.front, table.back)  # the obstacle rule of the pose itself
         for i in range(core.n):
             dist = car_moves(core, table, i).dist
             goal = (table.front == core.goal_front[i]).all(-1) & (table.back == core.goal_back[i]).all(-1)

@@ -393,6 +393,13 @@ class GridCore:
         hit = (enter == of) | (enter == ob)
         return hit & moving[:, :, None] & present[:, None, :] & ~self._self(front.shape[1])
 
+    def too_near_obstacle(self, front: np.ndarray, back: np.ndarray) -> np.ndarray:
+        """[...]: the body at the pose (front, back) [..., 2] is closer than the obstacle clearance to an
+        obstacle (all False where the rules have no obstacle clearance)."""
+        if self.tables is None or self.rules.obstacle_clearance is None:
+            return np.zeros(np.shape(front)[:-1], dtype=bool)
+        return self.tables.obstacle[self._pose_id(front, back)] < self.rules.obstacle_clearance
+
     def alone_refused(self, front: np.ndarray, back: np.ndarray, action: np.ndarray) -> np.ndarray:
         """[B, n]: the move of ``action`` from (front, back) [B, n, 2] breaks the obstacle rule or the move
         check (off the map or into a wall is the wall rule's, not this)."""
@@ -519,13 +526,11 @@ class GridCore:
         if self.tables is None:
             return None
         r, t = self.rules, self.tables
-        pid = self._pose_id(front, back)
-        if r.obstacle_clearance is not None:
-            for i in np.nonzero(present)[0]:
-                d = t.obstacle[pid[i]]
-                if d < r.obstacle_clearance:
-                    return int(i), (f"body {_gap(d)} an obstacle, below the obstacle clearance "
-                                    f"{r.obstacle_clearance:g} m")
+        near = self.too_near_obstacle(front, back) & present
+        if near.any():
+            i = int(np.argmax(near))
+            d = t.obstacle[self._pose_id(front[i], back[i])]
+            return i, f"body {_gap(d)} an obstacle, below the obstacle clearance {r.obstacle_clearance:g} m"
         if self._close is not None:
             close = self.too_close(front[None], back[None], present[None])[0]
             for i, j in zip(*np.nonzero(np.triu(close))):
