@@ -47,8 +47,8 @@ from cr_opt.stages.obca import (
     static_duals_from,
     static_selection,
 )
-from cr_opt.stages.single import bezier_states, build_guided, build_obca
-from cr_opt.stages.steps import check_steps
+from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
+from cr_opt.stages.steps import check_steps, stitch
 from cr_opt.strategies import Strategies
 
 Progress = Callable[[str], None]
@@ -108,6 +108,7 @@ class _Run:
         self.problems: list[dict] = []
         self.warnings: list[str] = []
         self.blamed: set[tuple[str, int]] = set()  # (stage, car) whose steps were checked
+        self.stitched: dict[int, np.ndarray] = {}  # car -> its OBCA step-check solutions, stitched
         self.guides: dict[int, CarGuide] = {}
         for v in self.scenario.vehicles:
             try:
@@ -193,7 +194,8 @@ def _stages(run: _Run) -> bool:
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
 
     def single_stage(name: str, build, retry=None, blame_first=None, refine=None) -> tuple[dict, dict, dict, bool]:
-        """Every car's solve, retried with longer steps where it fails; ``blame_first(i, sol, Ts)`` runs
+        """Every car's solve, retried with longer steps (``retry``: Ts_bar factors, or car -> factors)
+        where it fails; ``blame_first(i, sol, Ts)`` runs
         the step check after a car's first failure, before its (costly) retries; ``refine(i, sol, cfg)``
         may re-solve a converged solve (the exact check)."""
         Z, U, sols, ok = {}, {}, {}, True
@@ -209,7 +211,8 @@ def _stages(run: _Run) -> bool:
             sol = attempt(i, car_cfg[i])
             if not sol.success and blame_first is not None:
                 blame_first(i, sol, car_cfg[i].Ts_bar)
-            tries = [f for f in (retry or ()) if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
+            factors = retry(i) if callable(retry) else (retry or ())
+            tries = [f for f in factors if config.Ts_bounds[0] <= f * config.Ts_bar <= config.Ts_bounds[1]
                      and f * config.Ts_bar > car_cfg[i].Ts_bar + 1e-9]  # only steps longer than the car's now
             for factor in tries if not sol.success else ():
                 run.check(name)
@@ -227,12 +230,19 @@ def _stages(run: _Run) -> bool:
     def stage_Ts() -> float:
         return max(c.Ts_bar for c in car_cfg.values())
 
+    def common(Z: dict, U: dict) -> dict[int, CarTrajectory]:
+        """A single-car stage's trajectories, every car driven at the longest step time (stage_Ts): one
+        clock for the result, as its verification and input hold period assume."""
+        T = stage_Ts()
+        return {i: resample(i, *retimed(Z[i], U[i], car_cfg[i].Ts_bar / T), T / config.elements_per_step, config)
+                for i in ids}
+
     # 2. strategy-guided, per car, fixed Ts (retried with longer steps where it fails)
     Zg, Ug, gsols, ok = single_stage(
         "guided", lambda i, cfg: build_guided(scenario, guides[i], cfg, bezier_states(scenario, guides[i], cfg)),
         config.guided_retry)
     if ok:
-        run.best = ("guided", progressive["guided"], stage_Ts())
+        run.best = ("guided", common(Zg, Ug), stage_Ts())
     _blame_steps(run, [i for i in ids if not gsols[i].success], "guided", obstacles=False,
                  Z=Zg, Ts={i: car_cfg[i].Ts_bar for i in ids})
 
@@ -248,12 +258,33 @@ def _stages(run: _Run) -> bool:
     # longer steps it has not tried yet, from its guided path driven slower
     guided_Ts = {i: car_cfg[i].Ts_bar for i in ids}
 
+    def start_path(i: int) -> np.ndarray:
+        """Where the car's OBCA solves start (in element units): its guided path, or once its steps were
+        checked, those steps' own solutions stitched together (``stages.steps.stitch``)."""
+        return run.stitched[i] if i in run.stitched else Zg[i]
+
     def obca_problem(i: int, cfg: OptConfig):
-        Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
+        if i in run.stitched:
+            Z0, _ = retimed(run.stitched[i], np.zeros((2, 0)), config.Ts_bounds[1] / cfg.Ts_bar)
+            U0 = guess_inputs(Z0, cfg, cfg.Ts_bar / config.elements_per_step)
+        else:
+            Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
         return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i])
 
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
         _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
+        if i in run.stitched:  # the retries start there: the obstacles near it, and every dual fitted to it
+            static_pts[i] = static_selection(scenario, run.stitched[i], config.degree, config.obstacle_margin,
+                                             tag=STITCH_TAG)
+            static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
+
+    def obca_retries(i: int) -> tuple[float, ...]:
+        """The longer steps to retry a failed car with; with its steps found drivable alone at the slowest
+        step time, that one last."""
+        if not config.obca_retry:
+            return ()
+        slowest = config.Ts_bounds[1] / config.Ts_bar
+        return (*config.guided_retry, slowest) if i in run.stitched else config.guided_retry
 
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
@@ -269,19 +300,18 @@ def _stages(run: _Run) -> bool:
                 f"(clearance {chk.min_static:.3f} m)")
             duals = _join(static_duals_from(sol, f"c{i}", static_pts[i]), _static_ws(run, Z, add, i))
             static_pts[i] = {**static_pts[i], **add}
-            # the points stay for the car's retries, which start from its guided path: their duals there too
+            # the points stay for the car's retries, which start from start_path: their duals there too
             # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
-            static_duals[i] = _join(static_duals[i], _static_ws(run, Zg[i], add, i))
+            static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals).solve(), config)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
             if not sol.success:
                 return sol
         return sol
 
-    Zo, Uo, sols, ok = single_stage("obca", obca_problem, config.guided_retry if config.obca_retry else None,
-                                    blame_first=blame_obca, refine=refine_obca)
+    Zo, Uo, sols, ok = single_stage("obca", obca_problem, obca_retries, blame_first=blame_obca, refine=refine_obca)
     if ok:
-        run.best = ("obca", progressive["obca"], stage_Ts())
+        run.best = ("obca", common(Zo, Uo), stage_Ts())
     _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
                  Z=Zo, Ts={i: car_cfg[i].Ts_bar for i in ids})
     for i in ids:
@@ -405,6 +435,7 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
+STITCH_TAG = 25  # block tag of the static points around a car's stitched step-check path
 OBCA_TAG = 30  # block tags of the static points that the OBCA stage's exact check adds (one per round)
 SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed
 # trajectories of the earlier cars leave no room, to the least overlap, which still helps the joint stage
@@ -469,6 +500,10 @@ def _blame_steps(run: _Run, cars: list[int], stage: str, obstacles: bool, Z: dic
         verdicts = check_steps(run.scenario, run.guides[i], states, run.config, obstacles, Z=Z[i], Ts=Ts[i],
                                on_solve=lambda sol, k, i=i: run.record(f"{stage}_steps", sol, i, step=k))
         bad = [v for v in verdicts if v.drivable is False]
+        if obstacles and not bad:
+            Zs = stitch(run.scenario, run.guides[i], verdicts, run.config)
+            if Zs is not None:
+                run.stitched[i] = Zs
         for v in bad:
             run.problems.append(v.to_dict())
             run.say(f"problem: car {v.car}, step {v.step}: {v.reason}")

@@ -220,6 +220,64 @@ def test_a_failed_obca_car_is_retried_with_a_longer_step(monkeypatch):
     assert [rec.extra["Ts"] for rec in off.stages if rec.name == "obca"] == [3.0]
 
 
+def test_a_car_failing_every_obca_start_is_retried_from_its_checked_steps(monkeypatch):
+    # the OBCA stage fails from the guided path at every step time (one IPOPT iteration, as a path that cuts a
+    # wall does); the step check then finds each step drivable alone, and the retries start from those steps'
+    # solutions, stitched, up to the slowest step time, at which each step was found drivable
+    import cr_opt.solve as solve_mod
+
+    real_build, real_stitch = solve_mod.build_obca, solve_mod.stitch
+    seen, stitched = [], []
+
+    def flaky(scenario, guide, cfg, Z0, U0, points, duals):
+        seen.append((cfg.Ts_bar, Z0.copy()))
+        return real_build(scenario, guide, replace(cfg, max_iter=1) if len(seen) < 4 else cfg, Z0, U0, points, duals)
+
+    def keep(*a, **k):
+        stitched.append(real_stitch(*a, **k))
+        return stitched[-1]
+
+    monkeypatch.setattr(solve_mod, "build_obca", flaky)
+    monkeypatch.setattr(solve_mod, "stitch", keep)
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    r = solve(s, OptConfig(**CFG))
+    assert [Ts for Ts, _ in seen[:4]] == [3.0, 4.5, 6.0, 10.0]
+    assert len(stitched) == 1 and stitched[0] is not None
+    for Ts, Z0 in seen[1:4]:  # the stitched path, driven at the retry's step time
+        np.testing.assert_allclose(Z0[[0, 1, 2, 4]], stitched[0][[0, 1, 2, 4]])
+        np.testing.assert_allclose(Z0[3] * Ts, stitched[0][3] * 10.0)
+    assert not np.allclose(seen[0][1][:2], stitched[0][:2])  # the first start was the guided path
+    obca = [rec for rec in r.stages if rec.name == "obca"]
+    assert obca[3].success and obca[3].extra["Ts"] == 10.0
+    assert r.status == "solved" and r.verified
+
+
+def test_a_single_car_stage_result_has_one_clock(monkeypatch):
+    # car 0's OBCA stage needs the longer step, car 1's does not, and the joint stage fails: the result is
+    # the OBCA stage's, with both cars driven at the longer step (its verification integrates the inputs
+    # held for Ts / elements_per_step, which holds only if every car runs on that clock)
+    import cr_opt.solve as solve_mod
+
+    real_build, real_joint = solve_mod.build_obca, solve_mod.build_joint
+    first = []
+
+    def car0_retried(scenario, guide, cfg, Z0, U0, points, duals):
+        first.append(guide.id)
+        slow = guide.id == 0 and first.count(0) == 1
+        return real_build(scenario, guide, replace(cfg, max_iter=1) if slow else cfg, Z0, U0, points, duals)
+
+    monkeypatch.setattr(solve_mod, "build_obca", car0_retried)
+    monkeypatch.setattr(solve_mod, "build_joint", lambda sc, g, config, *a, **k: real_joint(
+        sc, g, replace(config, max_iter=1), *a, **k))
+    s = load_strategies(DATA / "opt_2v_pass.json")
+    r = solve(s, OptConfig(**CFG, joint_retry=False, step_check=None))
+    assert r.status == "failed:joint" and r.stage == "obca" and r.Ts == 4.5
+    for vid, tr in r.trajectories.items():
+        assert tr.t[-1] == pytest.approx(4.5 * s.horizon(vid))
+    assert r.progressive["obca"][1].t[-1] == pytest.approx(3.0 * s.horizon(1))  # the stage's own, as solved
+    assert r.verification["max_drift"] < 0.1 and r.verification["kinematics_ok"]
+
+
 def test_retimed_keeps_the_path_and_the_dynamics():
     from cr_opt.collocation import dynamics_residuals
     from cr_opt.model import bicycle

@@ -61,3 +61,23 @@ def test_the_check_can_be_switched_off():
                                                        time_limit=60))
     assert not r.problems and not any(rec.name.endswith("_steps") for rec in r.stages)
     assert not r.solved and any(rec.name == "joint" for rec in r.stages)  # found only after the joint stage
+
+
+def test_stitch_puts_each_checked_step_in_its_place():
+    import numpy as np
+
+    from cr_opt.stages.steps import stitch
+
+    s = _strategies(REVERSE_STRAIGHT)
+    guide = car_guide(s.scenario, s.states[0], 0, CFG)
+    verdicts = _verdicts(REVERSE_STRAIGHT, obstacles=True)
+    Z = stitch(s.scenario, guide, verdicts, CFG)
+    span = CFG.elements_per_step * CFG.degree
+    assert Z.shape == (5, guide.K * span + 1)
+    for v in verdicts:  # step k's columns are that step's own solution (a shared column: the later step's start)
+        last = v.step == guide.K
+        np.testing.assert_array_equal(Z[:, (v.step - 1) * span:v.step * span + last], v.Z[:, :span + last])
+    np.testing.assert_allclose(Z[:3, 0], guide.z0[:3])
+    bad = _verdicts(REVERSE_DIAGONAL, obstacles=True)
+    assert stitch(s.scenario, car_guide(s.scenario, _strategies(REVERSE_DIAGONAL).states[0], 0, CFG), bad,
+                  CFG) is None  # an undrivable step: nothing to stitch

@@ -20,7 +20,7 @@ and the solve goes on.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -45,6 +45,7 @@ class StepVerdict:
     drivable: bool | None  # None: the solver did not settle it (e.g. its iteration limit)
     reason: str = ""
     slack: float = 0.0  # how far (m) the body must come inside d_min of an obstacle
+    Z: np.ndarray | None = field(default=None, repr=False)  # the step's columns at the slowest step time
 
     def to_dict(self) -> dict:
         return {"car": self.car, "step": self.step, "reason": self.reason}
@@ -135,7 +136,27 @@ def check_steps(scenario: Scenario, guide: CarGuide, states: list[Pose2], config
             if on_solve is not None:
                 on_solve(sol, k + 1)
             v = verdict(sol, scenario, guide, states, k, config)
+            if sol.success:
+                v.Z = sol.values[f"{prefix(guide)}Z"]
             if v.drivable is not False:
                 break
         out.append(v)
     return out
+
+
+def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], config: OptConfig) -> np.ndarray | None:
+    """The car's whole state matrix at the slowest step time, made of the step check's solutions (the
+    Bezier guess on standing steps): a warm start in which each step is one the car can drive alone, where
+    the guided path may cut a wall. The pieces need not meet at the step boundaries (a
+    boundary column holds the later step's start). None unless every
+    moving step has a converged solve that is not ruled undrivable (a doubtful step's path still helps)."""
+    moving = [k for k in range(guide.K) if guide.directions[k] != 0]
+    by_step = {v.step - 1: v for v in verdicts}
+    if any(k not in by_step or by_step[k].drivable is False or by_step[k].Z is None for k in moving):
+        return None
+    cfg = replace(config, Ts_bar=config.Ts_bounds[1])
+    Z = bezier_states(scenario, guide, cfg)
+    span = config.elements_per_step * config.degree
+    for k in moving:
+        Z[:, k * span:(k + 1) * span + 1] = by_step[k].Z
+    return Z
