@@ -34,7 +34,9 @@ class OptConfig:
     (a grid step it cannot drive in Ts_bar, e.g. a diagonal move out of a slot) is retried with Ts_bar
     times each ``guided_retry`` factor; its single-car stages then keep that step time. A car whose OBCA
     stage fails (the obstacles leave too little room for the step time) is retried the same way with the
-    longer factors it has not tried (``obca_retry``), from its guided path driven slower. The joint stage
+    longer factors it has not tried (``obca_retry``), from its guided path driven slower; once the step check
+    has found each of its steps drivable alone, from those steps' solutions instead, and last at the
+    slowest step time ``Ts_bounds[1]``, at which they were found drivable. The joint stage
     starts from the longest such step time with every car's warm start rescaled to it.
 
     Cost ``"paper"``: the stage cost c = delta^2 + v^2 omega^2 + a^2 + 1 integrated over each car's horizon.

@@ -1,8 +1,8 @@
 """``solve``: strategies -> verified trajectories, through the progressive stages of paper section 4.
 
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar, longer steps where it fails), 3 H-OBCA
-duals, 4 OBCA OCP (per car; a car that fails at every step time has its steps checked alone, and a step no
-body can drive stops the solve, named), 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved
+duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops the
+solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved
 while the exact check finds violations; where it fails, tried again from the sequential stage, in which
 each car in turn keeps clear of the cars solved before it). A stage that fails is recorded and the next
 stage still starts from its iterate.
@@ -274,6 +274,8 @@ def _stages(run: _Run) -> bool:
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
         _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
         if i in run.stitched:  # the retries start there: the obstacles near it, and every dual fitted to it
+            say(f"stage obca car {i}: retrying from its steps' own solutions, stitched, up to Ts = "
+                f"{config.Ts_bounds[1]:g} s")
             static_pts[i] = static_selection(scenario, run.stitched[i], config.degree, config.obstacle_margin,
                                              tag=STITCH_TAG)
             static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
