@@ -1,11 +1,11 @@
 """``solve``: strategies -> verified trajectories, through the progressive stages of paper section 4.
 
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar, longer steps where it fails), 3 H-OBCA
-duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops the
-solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car duals, 6 joint OCP with the shared free Ts (re-solved
-while the exact check finds violations; where it fails, tried again from the sequential stage, in which
-each car in turn keeps clear of the cars solved before it). A stage that fails is recorded and the next
-stage still starts from its iterate.
+duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops
+the solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car
+duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations; where it
+fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars solved
+before it). A stage that fails is recorded and the next stage still starts from its iterate.
 
 The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean
 (or, where the joint stage failed, when the sequential stage's trajectories are clean: the result then
@@ -195,9 +195,8 @@ def _stages(run: _Run) -> bool:
 
     def single_stage(name: str, build, retry=None, blame_first=None, refine=None) -> tuple[dict, dict, dict, bool]:
         """Every car's solve, retried with longer steps (``retry``: Ts_bar factors, or car -> factors)
-        where it fails; ``blame_first(i, sol, Ts)`` runs
-        the step check after a car's first failure, before its (costly) retries; ``refine(i, sol, cfg)``
-        may re-solve a converged solve (the exact check)."""
+        where it fails; ``blame_first(i, sol, Ts)`` runs the step check after a car's first failure, before
+        its (costly) retries; ``refine(i, sol, cfg)`` may re-solve a converged solve (the exact check)."""
         Z, U, sols, ok = {}, {}, {}, True
         progressive[name] = {}
 

@@ -147,9 +147,9 @@ def check_steps(scenario: Scenario, guide: CarGuide, states: list[Pose2], config
 def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], config: OptConfig) -> np.ndarray | None:
     """The car's whole state matrix at the slowest step time, made of the step check's solutions (the
     Bezier guess on standing steps): a warm start in which each step is one the car can drive alone, where
-    the guided path may cut a wall. The pieces need not meet at the step boundaries (a
-    boundary column holds the later step's start). None unless every
-    moving step has a converged solve that is not ruled undrivable (a doubtful step's path still helps)."""
+    the guided path may cut a wall. The pieces need not meet at the step boundaries (a boundary column
+    holds the later step's start). None unless every moving step has a converged solve that is not ruled
+    undrivable (a doubtful step's path still helps)."""
     moving = [k for k in range(guide.K) if guide.directions[k] != 0]
     by_step = {v.step - 1: v for v in verdicts}
     if any(k not in by_step or by_step[k].drivable is False or by_step[k].Z is None for k in moving):
