@@ -312,9 +312,8 @@ class GridCore:
             if r.obstacle_clearance is not None:
                 nf, nb = apply_action(front, back, np.full(n_pose, a))
                 inside = ((nb >= -1) & (nb <= [self.W, self.H])).all(-1)
-                tid = np.where(inside, self._pose_id(np.clip(nf, -1, [self.W, self.H]),
-                                                     np.clip(nb, -1, [self.W, self.H])), 0)
-                ok[:, a] = ~inside | (t.obstacle[tid] >= r.obstacle_clearance)
+                lim = [self.W, self.H]
+                ok[:, a] = ~inside | ~self.too_near_obstacle(np.clip(nf, -1, lim), np.clip(nb, -1, lim))
             if r.move_clearance is not None and r.move_check in ("all", "reverse") and (r.move_check == "all"
                                                                                         or MOVE[a] < 0):
                 ok[:, a] &= t.swept[:, a] >= r.move_clearance
@@ -556,8 +555,8 @@ class GridCore:
             return "drives into a wall or off the map"
         r, t = self.rules, self.tables
         if act[0, k] != STOP and self.alone_refused(front, back, act)[0, k]:
-            d = t.obstacle[self._pose_id(raw_f[0, k], raw_b[0, k])]
-            if r.obstacle_clearance is not None and d < r.obstacle_clearance:
+            if self.too_near_obstacle(raw_f[0, k], raw_b[0, k]):
+                d = t.obstacle[self._pose_id(raw_f[0, k], raw_b[0, k])]
                 return (f"its body at the new pose would be {_gap(d)} an obstacle, below the obstacle "
                         f"clearance {r.obstacle_clearance:g} m")
             d = (self._start_swept[k, act[0, k]] if self._start_pid is not None
