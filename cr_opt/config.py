@@ -97,6 +97,8 @@ class OptConfig:
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
     # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
+    obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
+    # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
@@ -146,6 +148,7 @@ class OptConfig:
         pos_num("tight_margin", allow_zero=True)
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
+        pos_num("obstacle_corridor", allow_zero=True, allow_none=True)
         pos_num("time_limit", allow_none=True)
         pos_num("dual_reg", allow_zero=True)
         pos_num("dual_norm_min", allow_zero=True)

@@ -42,6 +42,8 @@ from cr_opt.stages.obca import (
     Points,
     StaticDuals,
     build_static_dual_ws,
+    corridor_selection,
+    merge_points,
     new_points,
     pair_duals_from,
     static_duals_from,
@@ -246,6 +248,13 @@ def _stages(run: _Run) -> bool:
                  Z=Zg, Ts={i: car_cfg[i].Ts_bar for i in ids})
 
     # 3. H-OBCA duals against the static obstacles
+    def corridor(i: int, Z: np.ndarray, tag: int) -> Points:
+        """The static blocks along car i's strategy (``obstacle_corridor``; none when it is off)."""
+        if config.obstacle_corridor is None or config.obstacle_margin is None:
+            return {}
+        return corridor_selection(scenario, guides[i].nominal, (Z.shape[1] - 1) // config.degree, config.degree,
+                                  config.elements_per_step, config.obstacle_corridor, tag=tag)
+
     static_pts: dict[int, Points] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
@@ -272,12 +281,21 @@ def _stages(run: _Run) -> bool:
 
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
         _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
+        # the retries take the obstacles along the strategy too: a failed solve may have left the warm start's
+        # pruned set (on generated lots re-solves after the exact check were then infeasible, 250 s on a lot)
         if i in run.stitched:  # the retries start there: the obstacles near it, and every dual fitted to it
             say(f"stage obca car {i}: retrying from its steps' own solutions, stitched, up to Ts = "
                 f"{config.Ts_bounds[1]:g} s")
-            static_pts[i] = static_selection(scenario, run.stitched[i], config.degree, config.obstacle_margin,
-                                             tag=STITCH_TAG)
+            static_pts[i] = merge_points(static_selection(scenario, run.stitched[i], config.degree,
+                                                          config.obstacle_margin, tag=STITCH_TAG),
+                                         corridor(i, run.stitched[i], STITCH_TAG))
             static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
+        else:
+            add = new_points(static_pts[i], {k[0]: us for k, us in corridor(i, Zg[i], CORRIDOR_TAG).items()},
+                             tag=CORRIDOR_TAG)
+            if add:
+                static_pts[i] = {**static_pts[i], **add}
+                static_duals[i] = _join(static_duals[i], _static_ws(run, Zg[i], add, i))
 
     def obca_retries(i: int) -> tuple[float, ...]:
         """The longer steps to retry a failed car with; with its steps found drivable alone at the slowest
@@ -306,6 +324,11 @@ def _stages(run: _Run) -> bool:
             static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals).solve(), config)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
+            if not sol.success:  # it started inside the obstacle it met: start over from the start path
+                say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
+                    f"path, with the added points")
+                sol = _clear(obca_problem(i, cfg).solve(), config)
+                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, restart=True)
             if not sol.success:
                 return sol
         return sol
@@ -436,6 +459,7 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
+CORRIDOR_TAG = 24  # block tag of the static points along a failed car's strategy (obstacle_corridor)
 STITCH_TAG = 25  # block tag of the static points around a car's stitched step-check path
 OBCA_TAG = 30  # block tags of the static points that the OBCA stage's exact check adds (one per round)
 SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed

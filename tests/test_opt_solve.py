@@ -340,3 +340,96 @@ def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
     for vid in refined[:1]:
         tr = r.progressive["obca"][vid.vehicle]
         assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
+
+
+def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_strategy(monkeypatch):
+    # the warm start's blocks miss the slot walls a car drives between (no block is selected from the guided
+    # path), and the car's first OBCA solve fails: its retries take the obstacles near each step's nominal
+    # poses (obstacle_corridor), so the retry has the walls from the start and needs no exact-check re-solve
+    import cr_opt.solve as solve_mod
+    from cr_opt.stages.obca import corridor_selection
+
+    real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
+    sel_calls, builds, failed = [], [], []
+
+    def nothing_first(scenario, Z, degree, margin, tag=0):
+        sel_calls.append(1)
+        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag)
+
+    class Failing:
+        def __init__(self, prob):
+            self.prob = prob
+
+        def solve(self):
+            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
+
+    def build(scenario, guide, cfg, Z0, U0, points, duals):
+        builds.append((guide.id, cfg.Ts_bar, {k: list(v) for k, v in points.items()}))
+        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
+        if guide.id == 1 and not failed:  # car 1 drives down the slot
+            failed.append(1)
+            return Failing(prob)
+        return prob
+
+    monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
+    monkeypatch.setattr(solve_mod, "build_obca", build)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    cfg = OptConfig(**CFG, step_check=None)
+    r = solve(s, cfg)
+    car1 = [(Ts, pts) for vid, Ts, pts in builds if vid == 1]
+    assert car1[0][1] == {} and car1[1][0] > car1[0][0]  # the first solve had no blocks; the retry longer steps
+    from cr_opt.guide import car_guide
+    g = car_guide(s.scenario, s.states[1], 1, cfg)
+    want = corridor_selection(s.scenario, g.nominal, g.K * cfg.elements_per_step, cfg.degree,
+                              cfg.elements_per_step, cfg.obstacle_corridor)
+    assert {k[0] for k in want} == {0, 1}  # the slot walls
+    got = car1[1][1]
+    for (m, _), us in want.items():
+        assert set(us) <= {u for k, v in got.items() if k[0] == m for u in v}
+    obca1 = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == 1]
+    assert obca1[-1].success and not any(rec.extra.get("refine") for rec in obca1)
+    assert r.status == "solved" and r.verified
+    assert _clearance_static(s.scenario, r.progressive["obca"][1], stride=2) >= cfg.d_min - 1e-3
+
+
+def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypatch):
+    # the re-solve after the exact check starts from the checked solution, which may sit inside the obstacle
+    # it met; when that fails, the car is solved again from its start path with the added points
+    import cr_opt.solve as solve_mod
+
+    real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
+    sel_calls, builds = [], []
+
+    def nothing_first(scenario, Z, degree, margin, tag=0):
+        sel_calls.append(1)
+        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag)
+
+    class Failing:  # the first re-solve after an exact check: reported infeasible
+        def __init__(self, prob):
+            self.prob = prob
+
+        def solve(self):
+            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
+
+    failed = []
+
+    def build(scenario, guide, cfg, Z0, U0, points, duals):
+        again = guide.id in builds  # the car's second build: the re-solve after its exact check
+        builds.append(guide.id)
+        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
+        if again and not failed:
+            failed.append(guide.id)
+            return Failing(prob)
+        return prob
+
+    monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
+    monkeypatch.setattr(solve_mod, "build_obca", build)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG, obstacle_corridor=None))
+    assert failed
+    car = failed[0]
+    recs = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == car]
+    assert [rec.success for rec in recs[:3]] == [True, False, True], [(x.status, x.extra) for x in recs]
+    assert recs[1].extra.get("refine") == 1 and recs[2].extra.get("restart") is True
+    assert r.status == "solved" and r.verified
+    assert _clearance_static(s.scenario, r.progressive["obca"][car], stride=2) >= OptConfig().d_min - 1e-3

@@ -14,7 +14,7 @@ from cr_opt.model import bicycle_np
 from cr_opt.polytopes import body_vertices, hrep_from_vertices
 from cr_opt.stages import bezier_states, build_guided, build_obca, build_static_dual_ws, static_selection
 from cr_opt.stages.joint import build_pair_dual, pair_point_distances, pair_selection
-from cr_opt.stages.obca import intervals, pair_duals_from, static_duals_from
+from cr_opt.stages.obca import intervals, pair_duals_from, static_duals_from, ukey
 from cr_opt.strategies import load_strategies
 
 CFG = OptConfig(degree=3, elements_per_step=2)
@@ -179,3 +179,27 @@ def test_exact_check_finds_a_planted_overlap_and_adds_tagged_points():
     assert key == (0, 1, 7) and len(us) > N  # columns, midpoints and a fine grid of the violated elements
     again = dense_check(s.scenario, guides, Z, U, CFG.Ts_bar, CFG, chk.new_pairs, static, tag=8)
     assert set(again.new_pairs.get((0, 1, 8), [])).isdisjoint(us)  # existing points are not added twice
+
+
+def test_corridor_selection_takes_the_obstacles_near_each_steps_nominal_poses():
+    # car 1 of the 2-car conflict drives down a one-cell slot in steps 3-5: the slot's two walls are 0.7 m from
+    # its nominal bodies there and 2 m or more before; another obstacle is 1.6-1.8 m from its first three poses
+    from cr_opt.stages.obca import corridor_selection
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    g = car_guide(s.scenario, s.states[1], 1, CFG)
+    E, d = CFG.elements_per_step, CFG.degree
+    N = g.K * E
+    us = column_u(N, d)
+
+    def selected(margin):
+        return {k[0]: v for k, v in corridor_selection(s.scenario, g.nominal, N, d, E, margin, tag=7).items()}
+
+    near = selected(0.75)
+    assert set(near) == {0, 1}  # the slot walls only
+    for m in (0, 1):  # every column of steps 2-4 (each ends or starts at a pose in the slot), no other
+        assert near[m] == [ukey(u) for u in us if 2 * E - 1e-9 <= u <= 5 * E + 1e-9]
+    wide = selected(2.0)
+    assert wide[4] == [ukey(u) for u in us if u <= 3 * E + 1e-9]  # steps 0-2: poses 0-2 are within 2 m
+    assert all(k[1] == 7 for k in corridor_selection(s.scenario, g.nominal, N, d, E, 2.0, tag=7))
+    assert selected(0.1) == {}

@@ -31,6 +31,7 @@ soft_joint: 0.0           # > 0: elastic distance bounds in the joint stage, wit
 joint_retry: true         # a failed joint stage is tried again from the sequential stage's trajectories
 sequential: false         # before the joint stage, each car in turn keeps clear of the cars solved before it
 obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
+obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the obstacles near its strategy too; null = off
 refine_points: 16        # uniform block points per element the exact check finds violated
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories

@@ -156,6 +156,29 @@ def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: flo
     return {(m, tag): [us[c] for c in np.nonzero(D[m] < margin)[0]] for m in range(M) if (D[m] < margin).any()}
 
 
+def corridor_selection(scenario: Scenario, nominal: np.ndarray, N: int, degree: int, elements_per_step: int,
+                       margin: float, tag: int = 0) -> Points:
+    """(obstacle, tag) -> the columns of each grid step whose obstacle lies within ``margin`` of the body at
+    the step's nominal start or end pose (``nominal``: (K+1, 3) rear-axle poses): the obstacles the strategy
+    takes the car near, wherever a warm start runs. A column on a step boundary belongs to both steps."""
+    us = [ukey(u) for u in column_u(N, degree)]
+    K = len(nominal) - 1
+    if K < 1 or not scenario.obstacles:
+        return {}
+    P = body_vertices(scenario.vehicle, nominal[:, 0], nominal[:, 1], nominal[:, 2])
+    near = np.array([polygon_distance(P, np.asarray(o, float)[None]) for o in scenario.obstacles]).reshape(
+        len(scenario.obstacles), K + 1) < margin
+    step_near = near[:, :-1] | near[:, 1:]  # (M, K): near the step's start or end pose
+    E = float(elements_per_step)
+    cols = np.zeros((len(scenario.obstacles), len(us)), bool)
+    for c, u in enumerate(us):
+        k = min(int(np.floor(u / E + 1e-9)), K - 1)
+        cols[:, c] = step_near[:, k]
+        if k > 0 and abs(u - k * E) < 1e-9:  # on the boundary: the step before too
+            cols[:, c] |= step_near[:, k - 1]
+    return {(m, tag): [us[c] for c in np.nonzero(cols[m])[0]] for m in range(len(cols)) if cols[m].any()}
+
+
 MAX_GAP = 0.6  # element units: consecutive block points closer than this are joined by an interval
 
 
