@@ -81,3 +81,26 @@ def test_stitch_puts_each_checked_step_in_its_place():
     bad = _verdicts(REVERSE_DIAGONAL, obstacles=True)
     assert stitch(s.scenario, car_guide(s.scenario, _strategies(REVERSE_DIAGONAL).states[0], 0, CFG), bad,
                   CFG) is None  # an undrivable step: nothing to stitch
+
+
+def test_a_straight_reverse_down_a_one_cell_lane_is_drivable():
+    # a generated lot (cr-lots seed 34, lot_s34_014): car 1 reverses down a one-cell lane, 0.35 m from the
+    # walls on each side. With the step problems' duals at their defaults the distance bounds read as cuts of
+    # 3.6 and 4.3 m and the step check named steps 15 and 16 undrivable, which stopped the solve; the duals
+    # fitted to the start path (as in the OBCA stage) find the steps drivable, with the body clear
+    import numpy as np
+    from opt_helpers import DATA
+
+    from cr_opt.geometry import body_polygons, polygon_distance
+    from cr_opt.strategies import load_strategies
+
+    s = load_strategies(DATA / "steps_lane_reverse.json")
+    cfg = OptConfig()
+    g = car_guide(s.scenario, s.states[1], 1, cfg)
+    verdicts = {v.step: v for v in check_steps(s.scenario, g, s.states[1], cfg, obstacles=True)}
+    for step in (15, 16):
+        v = verdicts[step]
+        assert v.drivable is True, v.reason
+        P = body_polygons(s.scenario.vehicle, v.Z[0], v.Z[1], v.Z[2])
+        clear = min(float(polygon_distance(P, np.asarray(o, float)[None]).min()) for o in s.scenario.obstacles)
+        assert clear >= cfg.d_min - 1e-3, (step, clear)

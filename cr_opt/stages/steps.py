@@ -30,7 +30,7 @@ from cr_opt.guide import CarGuide
 from cr_opt.scenario import Pose2, Scenario
 from cr_opt.stages.car import add_car
 from cr_opt.stages.nlp import NLP, Problem, Solution
-from cr_opt.stages.obca import add_static_obca, static_selection
+from cr_opt.stages.obca import add_static_obca, build_static_dual_ws, static_duals_from, static_selection
 from cr_opt.stages.single import bezier_states, guess_inputs, prefix
 
 SOFT = 100.0  # elastic penalty of the step problems (per metre of slack)
@@ -72,8 +72,12 @@ def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, o
         Z0 = bezier_states(scenario, sub, cfg)
     if obstacles and scenario.obstacles:
         pts = static_selection(scenario, Z0, cfg.degree, max(cfg.obstacle_margin or 0.0, 1.0))
+        # the duals start fitted to the start path, as in the OBCA stage: from the default duals the distance
+        # bounds of a clear path read as deep cuts (a straight reverse 0.35 m from a wall: "3.6 m into it")
+        ws = build_static_dual_ws(scenario, Z0, pts, cfg).solve() if any(pts.values()) else None
+        init = static_duals_from(ws, "", pts) if ws is not None and ws.success else None
         add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, cfg.degree), scenario, pts,
-                        cfg.d_min + cfg.clearance_margin, None, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT)
+                        cfg.d_min + cfg.clearance_margin, init, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT)
     prob = nlp.build(cfg)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, guess_inputs(Z0, cfg, h))
