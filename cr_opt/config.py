@@ -102,6 +102,10 @@ class OptConfig:
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
+    # problems with more variables than this run IPOPT in a forked child that is killed just after the time
+    # limit: one MUMPS factorisation of a diverging 58k-variable joint problem took 30 s, and no signal
+    # reaches Python inside it (None: always in-process; so too without fork or off the main thread)
+    isolate_above: int | None = 20_000
     print_level: int = 0
     ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}
 
@@ -141,6 +145,8 @@ class OptConfig:
         pos_int("dense_check_points")
         pos_int("refine_points")
         pos_int("print_level", 0)
+        if self.isolate_above is not None:
+            pos_int("isolate_above", 0)
         for n in ("Ts_bar", "d_min", "tol", "constr_viol_tol", "dt", "final_heading_tol"):
             pos_num(n)
         pos_num("shrink", allow_zero=True)

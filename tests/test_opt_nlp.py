@@ -76,3 +76,80 @@ def test_block_derivatives_on_every_stage_of_a_two_car_solve(fixture, monkeypatc
     for name, (x, f, g, opts) in seen.items():
         assert "hess_lag" in opts, name
         _assert_same(x, f, g, opts, rng, trials=2)
+
+
+def _rosenbrock_chain(n: int = 40) -> NLP:
+    p = NLP("chain")
+    a = p.var("a", n, lb=-5.0, ub=5.0, init=-1.0)
+    p.subject_to(a[0] + a[-1], -10.0, 10.0, name="ends")
+    p.minimize(sum(100 * (a[k + 1] - a[k] ** 2) ** 2 + (1 - a[k]) ** 2 for k in range(n - 1)))
+    return p
+
+
+def test_an_isolated_solve_returns_what_the_in_process_solve_returns():
+    from cr_opt.budget import Budget
+
+    plain = _rosenbrock_chain().build(OptConfig()).solve()
+    with nlp_mod.use_budget(Budget(60.0)):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    assert prob.isolated()
+    iso = prob.solve()
+    assert plain.success and iso.success, (plain.status, iso.status)
+    assert (iso.status, iso.iterations) == (plain.status, plain.iterations)
+    np.testing.assert_array_equal(iso.values["a"], plain.values["a"])
+    np.testing.assert_array_equal(iso.lam_g["ends"], plain.lam_g["ends"])
+    with nlp_mod.use_budget(Budget(60.0)):  # at or under the threshold, or without a deadline: in-process
+        assert not _rosenbrock_chain().build(OptConfig()).isolated()
+    with nlp_mod.use_budget(Budget(None)):
+        assert not _rosenbrock_chain().build(OptConfig(isolate_above=0)).isolated()
+
+
+def test_an_isolated_solve_deaf_to_signals_is_killed_just_after_the_time_limit(monkeypatch):
+    """A MUMPS factorisation lets no signal through; here the child blocks them and sleeps instead."""
+    import signal
+    import time
+
+    from cr_opt.budget import Budget
+
+    def deaf(self):
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM, signal.SIGINT, signal.SIGTERM})
+        time.sleep(60)
+
+    budget = Budget(1.0)
+    with nlp_mod.use_budget(budget):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    monkeypatch.setattr(nlp_mod.Problem, "_run", deaf)
+    t0 = time.monotonic()
+    sol = prob.solve()
+    waited = time.monotonic() - t0
+    assert sol.status == nlp_mod.STOPPED and not sol.success
+    assert waited < 1.0 + nlp_mod.KILL_GRACE + 1.0, waited
+    np.testing.assert_array_equal(sol.values["a"].ravel(), -1.0)  # the warm start is what it keeps
+
+
+def test_an_isolated_solve_that_hears_signals_stops_at_the_limit_and_its_errors_stay_errors(monkeypatch):
+    """A child that hears signals stops itself at the deadline, well before it would be killed; an error
+    inside the child's solve is an error status, not a stop."""
+    import time
+
+    from cr_opt.budget import Budget
+
+    def listening(self):  # a long solve that checks signals, as IPOPT does at each function evaluation
+        while True:
+            time.sleep(0.01)
+
+    with nlp_mod.use_budget(Budget(1.0)):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    monkeypatch.setattr(nlp_mod.Problem, "_run", listening)
+    t0 = time.monotonic()
+    sol = prob.solve()
+    assert sol.status == nlp_mod.STOPPED and time.monotonic() - t0 < 1.0 + nlp_mod.KILL_GRACE / 2
+
+    def broken(self):
+        raise RuntimeError("Error in Function::call for 'nlp_hess_l'")
+
+    with nlp_mod.use_budget(Budget(60.0)):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    monkeypatch.setattr(nlp_mod.Problem, "_run", broken)
+    sol = prob.solve()
+    assert sol.status.startswith("error: ") and "nlp_hess_l" in sol.status and not sol.success

@@ -36,5 +36,6 @@ refine_points: 16        # uniform block points per element the exact check find
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best
+isolate_above: 20000      # problems with more variables: IPOPT in a child process, killed just after the time limit; null = never
 print_level: 0            # IPOPT print level
 ipopt: {}                 # extra IPOPT options, e.g. {mumps_pivtol: 1.0e-4}

@@ -4,6 +4,12 @@ for a solver failure (the status says so)."""
 
 from __future__ import annotations
 
+import math
+import os
+import pickle
+import select
+import signal
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,6 +24,7 @@ from cr_opt.config import OptConfig
 
 INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
+KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
 
 
@@ -26,8 +33,6 @@ def _filtered_stderr(drop: str) -> Iterator[None]:
     """C-level stderr goes through a temporary file while inside; afterwards its lines are passed on except
     those containing ``drop`` (CasADi warns "KeyboardInterruptException" on stderr when a signal aborts IPOPT,
     which is how a time limit or Ctrl-C stops a solve here: no news to the user)."""
-    import os
-    import sys
     import tempfile
 
     try:
@@ -139,7 +144,8 @@ class NLP:
             return np.concatenate(parts) if parts else np.zeros(0)
 
         prob = Problem(self.name, solver, dict(self.blocks), cat(self._x0), cat(self._lbx), cat(self._ubx),
-                       cat(self._lbg), cat(self._ubg), dict(self.gblocks), budget=budget)
+                       cat(self._lbg), cat(self._ubg), dict(self.gblocks), budget=budget,
+                       isolate_above=config.isolate_above)
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
         prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
@@ -232,6 +238,7 @@ class Problem:
     lam_x0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     budget: Budget | None = field(repr=False, default=None)
+    isolate_above: int | None = None  # OptConfig.isolate_above
 
     @property
     def size(self) -> tuple[int, int]:
@@ -265,6 +272,88 @@ class Problem:
     def unpack(self, x: np.ndarray) -> dict[str, np.ndarray]:
         return {k: x[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
 
+    def _run(self) -> tuple:
+        """One IPOPT call: (x, f, g, lam_x, lam_g, return_status, success, iterations)."""
+        r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
+                        lam_x0=self.lam_x0, lam_g0=self.lam_g0)
+        stats = self.solver.stats()
+        return (np.asarray(r["x"]).ravel(), float(r["f"]), np.asarray(r["g"]).ravel(), np.asarray(r["lam_x"]).ravel(),
+                np.asarray(r["lam_g"]).ravel(), str(stats.get("return_status", "unknown")),
+                bool(stats.get("success", False)), int(stats.get("iter_count", 0)))
+
+    def isolated(self) -> bool:
+        """Whether this solve runs in a child process (see ``OptConfig.isolate_above``)."""
+        import threading
+
+        b = self.budget
+        return (b is not None and math.isfinite(b.deadline) and self.isolate_above is not None
+                and len(self.x0) > self.isolate_above and hasattr(os, "fork")
+                and threading.current_thread() is threading.main_thread())
+
+    def _run_in_child(self, budget: Budget) -> tuple:
+        """``_run`` in a forked child. The child stops itself at the deadline or on SIGINT / SIGTERM (its own
+        handlers, at IPOPT's next function evaluation); the parent forwards its own stop to the child, and
+        kills it ``KILL_GRACE`` s later if it has not answered, inside a factorisation that no signal
+        reaches. A killed child raises SolverInterrupt here: its iterate is lost, the warm start kept."""
+        sys.stdout.flush()
+        sys.stderr.flush()
+        rfd, wfd = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # child: never returns
+            code = 1
+            try:
+                os.close(rfd)
+                for s in (signal.SIGINT, signal.SIGTERM):
+                    signal.signal(s, lambda num, _f: budget.interrupt(signal.Signals(num).name))
+                signal.signal(signal.SIGALRM, lambda _n, _f: budget._timeout())
+                signal.setitimer(signal.ITIMER_REAL, max(budget.remaining(), 1e-3))
+                try:
+                    with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
+                        out = ("ok", self._run())
+                except (RuntimeError, SolverInterrupt) as e:
+                    out = ("raised", (str(e), budget.interrupted))
+                with os.fdopen(wfd, "wb") as pipe:
+                    pickle.dump(out, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(wfd)
+        chunks: list[bytes] = []
+        forwarded = killed = None
+        try:
+            with os.fdopen(rfd, "rb", buffering=0) as pipe:
+                while True:
+                    now = time.monotonic()
+                    if budget.reason and forwarded is None:
+                        os.kill(pid, signal.SIGTERM)  # stop at the next evaluation, with the iterate
+                        forwarded = now
+                    if forwarded is not None and now - forwarded > KILL_GRACE:
+                        os.kill(pid, signal.SIGKILL)
+                        killed = True
+                        break
+                    if select.select([pipe], [], [], 0.1)[0]:
+                        chunk = pipe.read(1 << 20)
+                        if not chunk:
+                            break
+                        chunks.append(chunk)
+        finally:
+            if killed is None and not chunks:  # an exception here (e.g. KeyboardInterrupt): no orphan
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            os.waitpid(pid, 0)
+        if killed or not chunks:
+            raise SolverInterrupt("killed at the time limit" if killed else "the solver process ended without "
+                                  "a result")
+        kind, out = pickle.loads(b"".join(chunks))
+        if kind == "raised":
+            message, signal_name = out
+            if signal_name and not budget.interrupted:  # a signal only the child got stops the parent too
+                budget.interrupt(signal_name)
+            raise SolverInterrupt(message) if budget.reason else RuntimeError(message)
+        return out
+
     def solve(self) -> Solution:
         """Run IPOPT from the initial point. A solve that the budget cuts short (its deadline, or a signal)
         has the status ``STOPPED`` and is not a success."""
@@ -274,23 +363,16 @@ class Problem:
             if budget is not None and budget.reason:
                 raise SolverInterrupt(budget.reason)
             if budget is None:
-                r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
-                                lam_x0=self.lam_x0, lam_g0=self.lam_g0)
+                out = self._run()
+            elif self.isolated():
+                out = self._run_in_child(budget)
             else:
                 with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
-                    r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
-                                    lam_x0=self.lam_x0, lam_g0=self.lam_g0)
-            stats = self.solver.stats()
-            status = str(stats.get("return_status", "unknown"))
-            success = bool(stats.get("success", False))
+                    out = self._run()
+            x, f, g, lx, lg, status, success, iters = out
             if budget is not None and (budget.reason or status == "Maximum_WallTime_Exceeded"):
                 status, success = STOPPED, False
-            iters = int(stats.get("iter_count", 0))
-            x = np.asarray(r["x"]).ravel()
-            f = float(r["f"])
-            g = np.asarray(r["g"]).ravel()
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
-            lx, lg = np.asarray(r["lam_x"]).ravel(), np.asarray(r["lam_g"]).ravel()
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
             status = STOPPED if budget is not None and budget.reason else f"error: {e}"[:200]
             success, iters, x = False, 0, self.x0.copy()
