@@ -136,9 +136,12 @@ class _Run:
                                  "max_violation": sol.max_violation, **extra})
         if sol.max_slack:
             rec.extra["max_slack"] = sol.max_slack
+        if sol.killed:
+            rec.extra["killed"] = True
         self.records.append(rec)
         who = f" car {vehicle}" if vehicle is not None else ""
-        self.say(f"stage {name}{who}: {sol.status}, {sol.iterations} it, {rec.seconds:.2f} s "
+        its = "killed inside IPOPT (no answer after the stop)" if sol.killed else f"{sol.iterations} it"
+        self.say(f"stage {name}{who}: {sol.status}, {its}, {rec.seconds:.2f} s "
                  f"(IPOPT {sol.seconds:.2f} s, {sol.size[0]} variables)")
         if sol.status == STOPPED:
             raise _Stop(self.budget.reason or "timeout", name)

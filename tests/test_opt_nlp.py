@@ -122,7 +122,7 @@ def test_an_isolated_solve_deaf_to_signals_is_killed_just_after_the_time_limit(m
     t0 = time.monotonic()
     sol = prob.solve()
     waited = time.monotonic() - t0
-    assert sol.status == nlp_mod.STOPPED and not sol.success
+    assert sol.status == nlp_mod.STOPPED and not sol.success and sol.killed
     assert waited < 1.0 + nlp_mod.KILL_GRACE + 1.0, waited
     np.testing.assert_array_equal(sol.values["a"].ravel(), -1.0)  # the warm start is what it keeps
 
@@ -144,6 +144,7 @@ def test_an_isolated_solve_that_hears_signals_stops_at_the_limit_and_its_errors_
     t0 = time.monotonic()
     sol = prob.solve()
     assert sol.status == nlp_mod.STOPPED and time.monotonic() - t0 < 1.0 + nlp_mod.KILL_GRACE / 2
+    assert not sol.killed
 
     def broken(self):
         raise RuntimeError("Error in Function::call for 'nlp_hess_l'")

@@ -24,6 +24,10 @@ from cr_opt.config import OptConfig
 
 INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
+class SolverKilled(SolverInterrupt):
+    """An isolated solve that did not stop in time and was killed (its iterate is lost)."""
+
+
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
 
@@ -221,6 +225,7 @@ class Solution:
     lam_x: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by variable block
     lam_g: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by constraint block
     max_slack: float = 0.0  # the largest elastic slack (soft OBCA), set by the caller that checks it
+    killed: bool = False  # an isolated solve killed after a stop: iterations unknown, values the warm start
 
 
 @dataclass
@@ -343,9 +348,10 @@ class Problem:
                 except ProcessLookupError:
                     pass
             os.waitpid(pid, 0)
-        if killed or not chunks:
-            raise SolverInterrupt("killed at the time limit" if killed else "the solver process ended without "
-                                  "a result")
+        if killed:
+            raise SolverKilled(f"no answer {KILL_GRACE:g} s after the stop: killed")
+        if not chunks:
+            raise SolverInterrupt("the solver process ended without a result")
         kind, out = pickle.loads(b"".join(chunks))
         if kind == "raised":
             message, signal_name = out
@@ -359,6 +365,7 @@ class Problem:
         has the status ``STOPPED`` and is not a success."""
         t0 = time.perf_counter()
         budget = self.budget
+        killed = False
         try:
             if budget is not None and budget.reason:
                 raise SolverInterrupt(budget.reason)
@@ -374,6 +381,7 @@ class Problem:
                 status, success = STOPPED, False
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
+            killed = isinstance(e, SolverKilled)
             status = STOPPED if budget is not None and budget.reason else f"error: {e}"[:200]
             success, iters, x = False, 0, self.x0.copy()
             lx, lg = np.zeros(len(self.x0)), np.zeros(len(self.lbg))
@@ -382,4 +390,4 @@ class Problem:
         lam_x = {k: lx[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
         lam_g = {k: lg[s:s + n] for k, (s, n) in self.gblocks.items()}
         return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol,
-                        self.build_seconds, self.size, lam_x, lam_g)
+                        self.build_seconds, self.size, lam_x, lam_g, killed=killed)
