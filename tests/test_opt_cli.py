@@ -400,12 +400,16 @@ def test_an_earlier_output_is_reused_and_its_stale_files_removed(monkeypatch, st
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt", "summary.txt", "trajectories.json"]
 
 
+ISOLATED = pytest.mark.parametrize("isolate", [[], ["--set", "isolate_above=0"]], ids=["in-process", "isolated"])
+
+
 @pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
-def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path):
+@ISOLATED
+def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path, isolate):
     out = tmp_path / "out"
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "cr_opt", "solve", str(DATA / "opt_2v_conflict.json"), "-o", str(out),
-                        "--time-limit", "1.5", "--no-gif"], capture_output=True, text=True, timeout=120)
+                        "--time-limit", "1.5", "--no-gif", *isolate], capture_output=True, text=True, timeout=120)
     wall = time.monotonic() - t0
     assert r.returncode == 1, r.stdout + r.stderr
     assert "time limit" in r.stderr and r.stderr.count("\n") == 1
@@ -417,13 +421,14 @@ def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path):
 
 
 @pytest.mark.skipif(not _solver_available(), reason="the NLP side (cr_opt.solve) is not installed")
-def test_sigint_stops_the_solve_and_writes_what_it_has(tmp_path):
+@ISOLATED
+def test_sigint_stops_the_solve_and_writes_what_it_has(tmp_path, isolate):
     import signal
 
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-m", "cr_opt", "solve", str(DATA / "opt_2v_conflict.json"), "-o",
-                          str(out), "--no-gif", "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                          str(out), "--no-gif", "--no-figures", *isolate], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
     for line in p.stdout:  # interrupt once the single-car stages run
         if "stage obca car 0" in line:
             p.send_signal(signal.SIGINT)
