@@ -88,16 +88,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="inputs held constant per S seconds, or 'sample' (per sample); default: the file's "
                    "input_hold")
 
-    c = sub.add_parser("steps", help="which steps of a strategies file no car body can drive: each step alone, "
-                       "then runs of consecutive steps in sequence (slow: about 1 s per run)")
-    c.add_argument("strategies", help="a cr-strategies/1 JSON file")
-    c.add_argument("--car", type=int, action="append", default=None, metavar="ID",
-                   help="check this car (repeatable; default: every car)")
-    c.add_argument("--window", type=int, default=4, metavar="W",
-                   help="the longest run of consecutive steps solved in sequence (default 4; 1: single steps only)")
-    c.add_argument("--config", help="a YAML file of OptConfig fields")
-    c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="set an OptConfig field")
-
     g = sub.add_parser("plot", help="(re)draw the figures and the GIF of a trajectories file")
     g.add_argument("trajectories", help="a cr-trajectories/1 file")
     g.add_argument("-o", "--out", help="output folder (default: the file's folder)")
@@ -291,7 +281,7 @@ def _write_solve(args: argparse.Namespace, config, result, out: Path, cars: list
         warnings += fig_warnings
     else:
         warnings.append("no trajectories: no figures")
-    lines = summary_lines(result, files + [out / "summary.txt"], warnings, source=args.strategies)
+    lines = summary_lines(result, files + [out / "summary.txt"], warnings)
     files.append(atomic_write_text(out / "summary.txt", "\n".join(lines) + "\n"))
     stale = remove_stale(out, files)
     print("\n" + "\n".join(lines))
@@ -354,10 +344,8 @@ def car_table(scenario, trajectories, steps: dict[int, int], verification: dict[
     return lines
 
 
-def summary_lines(result, files: list[Path], warnings: list[str], source: str = "STRATEGIES") -> list[str]:
-    """The one-screen summary of a solve: status, cars, stages, verification, files; where the solve
-    failed and a car failed every OBCA solve, a pointer to ``cr-opt steps`` (``source``: the strategies
-    file)."""
+def summary_lines(result, files: list[Path], warnings: list[str]) -> list[str]:
+    """The one-screen summary of a solve: status, cars, stages, verification, files."""
     from cr_opt.verify import summary_lines as verification_lines
 
     sc = result.scenario
@@ -375,12 +363,6 @@ def summary_lines(result, files: list[Path], warnings: list[str], source: str = 
             + (f"; ... {len(failed) - 6} more" if len(failed) > 6 else ""))
     for p in result.problems:
         out.append(f"problem: car {p.get('car')}, step {p.get('step')}: {p.get('reason')}")
-    obca = [s for s in result.stages if s.name == "obca" and s.vehicle is not None]
-    stuck = sorted({s.vehicle for s in obca} - {s.vehicle for s in obca if s.success})
-    if result.status != "solved" and stuck and not result.problems:
-        cars = " ".join(f"--car {i}" for i in stuck)
-        out.append(f"hint: car(s) {', '.join(map(str, stuck))} failed every OBCA solve, though no single step was "
-                   f"found undrivable; `cr-opt steps {source} {cars}` checks runs of their steps in sequence")
     if result.verification is not None:
         out += verification_lines(result.verification)
     else:
@@ -462,58 +444,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_FAIL if warnings else EXIT_OK
 
 
-def cmd_steps(args: argparse.Namespace) -> int:
-    """Each car's steps alone, then its runs of 2..W consecutive steps (``stages.steps``); exit 1 when a
-    step or a run is undrivable or doubtful."""
-    from cr_opt.guide import car_guide
-    from cr_opt.stages.steps import check_steps, check_windows
-    from cr_opt.strategies import StrategiesError, load_strategies
-
-    try:
-        strategies = load_strategies(args.strategies)
-    except FileNotFoundError as e:
-        raise UsageError(f"{e} (fix: give the path of a cr-strategies/1 file)") from None
-    except StrategiesError as e:
-        raise UsageError(_name_car_and_step(e, args.strategies)) from None
-    if args.window < 1:
-        raise UsageError(f"--window {args.window}: expected a number of steps >= 1 (fix: e.g. --window 4)")
-    config = build_config(args)
-    ids = sorted(strategies.states)
-    cars = ids if args.car is None else args.car
-    unknown = [i for i in cars if i not in strategies.states]
-    if unknown:
-        raise UsageError(f"--car {unknown[0]}: {args.strategies} has no car {unknown[0]} (its cars: {ids})")
-    sc, slow = strategies.scenario, config.Ts_bounds[1]
-    print(f"{args.strategies}: {sc.name}, cars {cars}, every piece alone at the slowest step time ({slow:g} s)")
-    faults = 0
-    for i in cars:
-        states = strategies.states[i]
-        guide = car_guide(sc, states, i, config)
-        t0 = time.perf_counter()
-        single = [v for v in check_steps(sc, guide, states, config, obstacles=True) if v.drivable is not True]
-        print(f"car {i}: {guide.K} steps; alone, {guide.K - len(single)} drivable "
-              f"({time.perf_counter() - t0:.1f} s)", flush=True)
-        for v in single:
-            print(f"  step {v.step}: {v.reason}")
-        runs: list = []
-        if args.window > 1 and not any(v.drivable is False for v in single):
-            t0, solved = time.perf_counter(), []
-            runs = check_windows(sc, guide, states, config, args.window,
-                                 on_solve=lambda _sol, a, b, seen=solved: seen.append((a, b)))
-            print(f"  runs of 2-{args.window} steps in sequence: {len(solved)} solved, {len(runs)} at fault "
-                  f"({time.perf_counter() - t0:.1f} s)", flush=True)
-            for v in runs:
-                print(f"  {v.reason}")
-        faults += len(single) + len(runs)
-    print("every step and run drivable" if not faults else
-          f"{faults} step(s) or run(s) undrivable, doubtful or not settled (IPOPT's verdicts are local)")
-    return EXIT_OK if not faults else EXIT_FAIL
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return {"solve": cmd_solve, "verify": cmd_verify, "plot": cmd_plot, "steps": cmd_steps}[args.command](args)
+        return {"solve": cmd_solve, "verify": cmd_verify, "plot": cmd_plot}[args.command](args)
     except UsageError as e:
         _err(str(e))
         return EXIT_USAGE

@@ -438,23 +438,3 @@ def test_sigint_stops_the_solve_and_writes_what_it_has(tmp_path, isolate):
     assert "Traceback" not in stderr and "interrupted" in stderr
     tr = load_trajectories(out / "trajectories.json")
     assert tr.status.startswith("interrupted:") and tr.vehicles
-
-
-def test_a_failed_solve_whose_car_failed_every_obca_solve_points_to_cr_opt_steps():
-    from cr_opt.cli import summary_lines
-    from cr_opt.result import OptResult, StageRecord
-    from cr_opt.strategies import load_strategies
-
-    s = load_strategies(DATA / "opt_2v_conflict.json")
-    stages = [StageRecord("obca", "Infeasible_Problem_Detected", 90, 1.0, vehicle=0, success=False),
-              StageRecord("obca", "Infeasible_Problem_Detected", 120, 2.0, vehicle=0, success=False),
-              StageRecord("obca", "Infeasible_Problem_Detected", 80, 1.0, vehicle=1, success=False),
-              StageRecord("obca", "Solve_Succeeded", 40, 1.0, vehicle=1, success=True),
-              StageRecord("joint", "Infeasible_Problem_Detected", 200, 9.0, success=False)]
-    r = OptResult(scenario=s.scenario, strategies=s, status="failed:joint", Ts=None, dt=0.05, stages=stages,
-                  trajectories={})
-    hints = [line for line in summary_lines(r, [], [], source="plan.json") if line.startswith("hint:")]
-    assert hints == ["hint: car(s) 0 failed every OBCA solve, though no single step was found undrivable; "
-                     "`cr-opt steps plan.json --car 0` checks runs of their steps in sequence"]
-    r.status = "solved"
-    assert not any(line.startswith("hint:") for line in summary_lines(r, [], [], source="plan.json"))

@@ -1,13 +1,11 @@
 """The step check: a grid step that no car body can drive is found early and named."""
 
-from opt_helpers import DATA
-
 from cr_opt.config import OptConfig
 from cr_opt.guide import car_guide
 from cr_opt.scenario import Pose2, scenario_from_dict
 from cr_opt.solve import solve
-from cr_opt.stages.steps import check_steps, check_windows
-from cr_opt.strategies import Strategies, load_strategies
+from cr_opt.stages.steps import check_steps
+from cr_opt.strategies import Strategies
 
 # a slot one cell wide and two deep, walled on both sides (the obstacles come from the walls), below a
 # two-cell aisle. The car stands nose-in, deep in the slot, at rest.
@@ -91,8 +89,10 @@ def test_a_straight_reverse_down_a_one_cell_lane_is_drivable():
     # 3.6 and 4.3 m and the step check named steps 15 and 16 undrivable, which stopped the solve; the duals
     # fitted to the start path (as in the OBCA stage) find the steps drivable, with the body clear
     import numpy as np
+    from opt_helpers import DATA
 
     from cr_opt.geometry import body_polygons, polygon_distance
+    from cr_opt.strategies import load_strategies
 
     s = load_strategies(DATA / "steps_lane_reverse.json")
     cfg = OptConfig()
@@ -104,35 +104,3 @@ def test_a_straight_reverse_down_a_one_cell_lane_is_drivable():
         P = body_polygons(s.scenario.vehicle, v.Z[0], v.Z[1], v.Z[2])
         clear = min(float(polygon_distance(P, np.asarray(o, float)[None]).min()) for o in s.scenario.obstacles)
         assert clear >= cfg.d_min - 1e-3, (step, clear)
-
-
-OPENING = DATA / "steps_opening_in_sequence.json"  # lot_s34_009's car 2, the first 5 steps of its plan
-
-
-def test_a_run_of_steps_each_drivable_alone_is_found_undrivable_in_sequence():
-    s = load_strategies(OPENING)
-    cfg = OptConfig()
-    guide = car_guide(s.scenario, s.states[2], 2, cfg)
-    assert all(v.drivable for v in check_steps(s.scenario, guide, s.states[2], cfg, obstacles=True))
-    seen = []
-    faults = check_windows(s.scenario, guide, s.states[2], cfg, 4, on_solve=lambda _s, a, b: seen.append((a, b)))
-    assert [(v.step, v.last) for v in faults] == [(2, 4)], [v.reason for v in faults]
-    assert faults[0].slack > cfg.clearance_margin / 2 and "steps 2-4 in sequence" in faults[0].reason
-    assert faults[0].to_dict()["last"] == 4
-    assert (3, 5) in seen and (1, 4) not in seen and (2, 5) not in seen  # runs holding the fault: not solved
-
-
-def test_runs_of_drivable_steps_pass_the_window_check():
-    s = _strategies(REVERSE_STRAIGHT)
-    guide = car_guide(s.scenario, s.states[0], 0, CFG)
-    assert check_windows(s.scenario, guide, s.states[0], CFG, 4) == []
-
-
-def test_the_steps_command_names_the_run_and_refuses_an_unknown_car(capsys):
-    from cr_opt.cli import main
-
-    assert main(["steps", str(OPENING)]) == 1
-    out = capsys.readouterr().out
-    assert "car 2: 5 steps; alone, 5 drivable" in out and "steps 2-4 in sequence" in out
-    assert main(["steps", str(OPENING), "--car", "7"]) == 2
-    assert "has no car 7" in capsys.readouterr().err

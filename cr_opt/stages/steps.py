@@ -34,7 +34,6 @@ from cr_opt.stages.obca import add_static_obca, build_static_dual_ws, static_dua
 from cr_opt.stages.single import bezier_states, guess_inputs, prefix
 
 SOFT = 100.0  # elastic penalty of the step problems (per metre of slack)
-WINDOW_REACH = 2.5  # m: a window's obstacles, by distance to its nominal bodies (one cell)
 INFEASIBLE = ("Infeasible_Problem_Detected",)  # IPOPT's (local) claim of no feasible point
 MOVES = {1: "forward", -1: "backward", 0: "stop"}
 
@@ -47,53 +46,32 @@ class StepVerdict:
     reason: str = ""
     slack: float = 0.0  # how far (m) the body must come inside d_min of an obstacle
     Z: np.ndarray | None = field(default=None, repr=False)  # the step's columns at the slowest step time
-    last: int | None = None  # a window of steps step..last driven in sequence (None: the one step)
 
     def to_dict(self) -> dict:
-        d = {"car": self.car, "step": self.step, "reason": self.reason}
-        if self.last is not None:
-            d["last"] = self.last
-        return d
+        return {"car": self.car, "step": self.step, "reason": self.reason}
 
 
-def step_guide(guide: CarGuide, k: int, w: int = 1) -> CarGuide:
-    """The piece of ``guide`` from state k to state k + w."""
-    last = k + w == guide.K
-    return replace(guide, K=w, back=guide.back[k:k + w + 1], front=guide.front[k:k + w + 1],
-                   nominal=guide.nominal[k:k + w + 1], directions=guide.directions[k:k + w],
+def step_guide(guide: CarGuide, k: int) -> CarGuide:
+    """The piece of ``guide`` from state k to state k + 1."""
+    last = k + 1 == guide.K
+    return replace(guide, K=1, back=guide.back[k:k + 2], front=guide.front[k:k + 2],
+                   nominal=guide.nominal[k:k + 2], directions=guide.directions[k:k + 1],
                    arrived=guide.arrived and last)
 
 
-def window_points(scenario: Scenario, sub: CarGuide, config: OptConfig) -> dict:
-    """Every obstacle within ``WINDOW_REACH`` of the body at one of the piece's nominal poses, at every
-    column: blocks pruned around a warm start let a piece of several steps read clear where it is not (a
-    23-step horizon read clear with blocks within 1 m of its Bezier guess, and then cut 0.70 m)."""
-    from cr_opt.collocation import column_u
-    from cr_opt.geometry import body_polygons, polygon_distance
-    from cr_opt.stages.obca import ukey
-
-    P = body_polygons(scenario.vehicle, sub.nominal[:, 0], sub.nominal[:, 1], sub.nominal[:, 2])
-    us = [ukey(u) for u in column_u(sub.K * config.elements_per_step, config.degree)]
-    return {(m, 0): list(us) for m, o in enumerate(scenario.obstacles)
-            if np.min(polygon_distance(P, np.asarray(o, float)[None])) < WINDOW_REACH}
-
-
 def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, obstacles: bool,
-               Z0: np.ndarray | None = None, w: int = 1) -> Problem:
-    """The OCP of steps k -> k + w of one car alone at the slowest step time (see the module doc), from
-    ``Z0`` (the piece's columns at that step time) or else the Bezier guess. A single step takes the
-    obstacles near its start path; a window of several steps every obstacle near its nominal poses
-    (``window_points``)."""
+               Z0: np.ndarray | None = None) -> Problem:
+    """The OCP of step k -> k + 1 of one car alone at the slowest step time (see the module doc), from
+    ``Z0`` (the step's columns at that step time) or else the Bezier guess."""
     cfg = replace(config, Ts_bar=config.Ts_bounds[1])
-    sub = step_guide(guide, k, w)
-    nlp = NLP(f"step_{guide.id}_{k + 1}" + (f"_{k + w}" if w > 1 else ""))
+    sub = step_guide(guide, k)
+    nlp = NLP(f"step_{guide.id}_{k + 1}")
     h = cfg.Ts_bar / cfg.elements_per_step
-    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0, final=k + w == guide.K)
+    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0, final=k + 1 == guide.K)
     if Z0 is None:
         Z0 = bezier_states(scenario, sub, cfg)
     if obstacles and scenario.obstacles:
-        pts = (window_points(scenario, sub, cfg) if w > 1 else
-               static_selection(scenario, Z0, cfg.degree, max(cfg.obstacle_margin or 0.0, 1.0)))
+        pts = static_selection(scenario, Z0, cfg.degree, max(cfg.obstacle_margin or 0.0, 1.0))
         # the duals start fitted to the start path, as in the OBCA stage: from the default duals the distance
         # bounds of a clear path read as deep cuts (a straight reverse 0.35 m from a wall: "3.6 m into it")
         ws = build_static_dual_ws(scenario, Z0, pts, cfg).solve() if any(pts.values()) else None
@@ -111,23 +89,16 @@ def _cells(p: Pose2) -> str:
 
 
 def verdict(sol: Solution, scenario: Scenario, guide: CarGuide, states: list[Pose2], k: int,
-            config: OptConfig, w: int = 1) -> StepVerdict:
-    """The verdict of the solve of steps k -> k + w (one step, or a window driven in sequence)."""
+            config: OptConfig) -> StepVerdict:
     slk = [float(np.max(v)) for name, v in sol.values.items() if "slk" in name and v.size]
     slack = max(slk, default=0.0)
-    if w == 1:
-        move = f"{MOVES[guide.directions[k]]} from {_cells(states[k])} to {_cells(states[k + 1])}"
-    else:
-        moves = ", ".join(MOVES[d] for d in guide.directions[k:k + w])
-        move = f"steps {k + 1}-{k + w} in sequence ({moves}) from {_cells(states[k])} to {_cells(states[k + w])}"
-    last = None if w == 1 else k + w
+    move = (f"{MOVES[guide.directions[k]]} from {_cells(states[k])} to {_cells(states[k + 1])}")
     slow = f"even alone at the slowest step time ({config.Ts_bounds[1]:g} s)"
     if sol.status in INFEASIBLE:  # the elastic obstacles are always satisfiable: the kinematics are at fault
         return StepVerdict(guide.id, k + 1, False, f"{move}: cannot be driven {slow}: the speed, steering and "
-                           f"rate limits do not allow it inside the strategy's squares ({sol.status})", slack,
-                           last=last)
+                           f"rate limits do not allow it inside the strategy's squares ({sol.status})", slack)
     if not sol.success:
-        return StepVerdict(guide.id, k + 1, None, f"{move}: not settled ({sol.status})", slack, last=last)
+        return StepVerdict(guide.id, k + 1, None, f"{move}: not settled ({sol.status})", slack)
     if slack > config.clearance_margin / 2:
         gap = config.d_min + config.clearance_margin - slack
         worst = max(((float(np.max(v)), name) for name, v in sol.values.items() if "slk" in name and v.size),
@@ -141,11 +112,10 @@ def verdict(sol: Solution, scenario: Scenario, guide: CarGuide, states: list[Pos
         how = (f"cut {-gap:.2f} m into obstacle{where}" if gap < 0 else
                f"come within {gap:.2f} m of obstacle{where}, below d_min {config.d_min:g} m")
         if -gap > config.step_check:
-            return StepVerdict(guide.id, k + 1, False, f"{move}: cannot be driven {slow}: the body must {how}", slack,
-                               last=last)
+            return StepVerdict(guide.id, k + 1, False, f"{move}: cannot be driven {slow}: the body must {how}", slack)
         return StepVerdict(guide.id, k + 1, None, f"{move}: doubtful: {slow} the solver's best path makes the body "
-                           f"{how}", slack, last=last)
-    return StepVerdict(guide.id, k + 1, True, slack=slack, last=last)
+                           f"{how}", slack)
+    return StepVerdict(guide.id, k + 1, True, slack=slack)
 
 
 def check_steps(scenario: Scenario, guide: CarGuide, states: list[Pose2], config: OptConfig, obstacles: bool,
@@ -176,29 +146,6 @@ def check_steps(scenario: Scenario, guide: CarGuide, states: list[Pose2], config
                 break
         out.append(v)
     return out
-
-
-def check_windows(scenario: Scenario, guide: CarGuide, states: list[Pose2], config: OptConfig,
-                  max_window: int = 4, on_solve=None) -> list[StepVerdict]:
-    """The shortest runs of 2 to ``max_window`` consecutive steps of one car (with a move) that it cannot
-    drive in sequence, or only doubtfully, although the check of single steps may pass every one of them:
-    each run is one elastic problem at the slowest step time with every obstacle near it
-    (``window_points``). A run that holds a run already found at fault is not solved;
-    ``on_solve(sol, first, last)`` sees each solve. Returns the verdicts that are not "drivable"."""
-    faults: list[StepVerdict] = []
-    for w in range(2, min(max_window, guide.K) + 1):
-        for k in range(guide.K - w + 1):
-            if not any(guide.directions[k:k + w]):
-                continue
-            if any(f.drivable is not None or f.slack > 0 for f in faults if k < f.step and f.last <= k + w):
-                continue  # holds a fault already named: no news
-            sol = build_step(scenario, guide, config, k, True, w=w).solve()
-            if on_solve is not None:
-                on_solve(sol, k + 1, k + w)
-            v = verdict(sol, scenario, guide, states, k, config, w)
-            if v.drivable is not True:
-                faults.append(v)
-    return faults
 
 
 def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], config: OptConfig) -> np.ndarray | None:
