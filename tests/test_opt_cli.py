@@ -416,7 +416,10 @@ def test_a_solve_killed_at_its_time_limit_leaves_a_readable_file(tmp_path, isola
     tr = load_trajectories(out / "trajectories.json")
     assert tr.status.startswith("timeout:") and tr.vehicles and tr.verification is not None
     assert (out / "snapshots.png").exists() and "status   timeout:" in (out / "summary.txt").read_text()
-    assert tr.extra["wall_seconds"] < 1.5 + 1.0  # the solve stops at its limit (within an IPOPT iteration)
+    # the solve stops at its limit: within an IPOPT iteration, and an isolated one at most KILL_GRACE later
+    from cr_opt.stages.nlp import KILL_GRACE
+
+    assert tr.extra["wall_seconds"] < 1.5 + 1.0 + (KILL_GRACE if isolate else 0.0)
     assert wall < 90  # the rest is start-up, verification and figures (slow on a loaded machine)
 
 

@@ -10,6 +10,7 @@ import pickle
 import select
 import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,12 +25,12 @@ from cr_opt.config import OptConfig
 
 INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
-class SolverKilled(SolverInterrupt):
-    """An isolated solve that did not stop in time and was killed (its iterate is lost)."""
-
-
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
+
+
+class SolverKilled(SolverInterrupt):
+    """An isolated solve that did not stop in time and was killed (its iterate is lost)."""
 
 
 @contextmanager
@@ -288,8 +289,6 @@ class Problem:
 
     def isolated(self) -> bool:
         """Whether this solve runs in a child process (see ``OptConfig.isolate_above``)."""
-        import threading
-
         b = self.budget
         return (b is not None and math.isfinite(b.deadline) and self.isolate_above is not None
                 and len(self.x0) > self.isolate_above and hasattr(os, "fork")
@@ -314,6 +313,8 @@ class Problem:
                 signal.setitimer(signal.ITIMER_REAL, max(budget.remaining(), 1e-3))
                 try:
                     with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
+                        if budget.reason:  # a stop that came before the handlers could raise
+                            raise SolverInterrupt(budget.reason)
                         out = ("ok", self._run())
                 except (RuntimeError, SolverInterrupt) as e:
                     out = ("raised", (str(e), budget.interrupted))
@@ -324,33 +325,29 @@ class Problem:
                 os._exit(code)
         os.close(wfd)
         chunks: list[bytes] = []
-        forwarded = killed = None
+        forwarded: float | None = None
+        done = killed = False
         try:
             with os.fdopen(rfd, "rb", buffering=0) as pipe:
-                while True:
+                while not done:
                     now = time.monotonic()
                     if budget.reason and forwarded is None:
                         os.kill(pid, signal.SIGTERM)  # stop at the next evaluation, with the iterate
                         forwarded = now
                     if forwarded is not None and now - forwarded > KILL_GRACE:
-                        os.kill(pid, signal.SIGKILL)
                         killed = True
                         break
                     if select.select([pipe], [], [], 0.1)[0]:
                         chunk = pipe.read(1 << 20)
-                        if not chunk:
-                            break
+                        done = not chunk
                         chunks.append(chunk)
         finally:
-            if killed is None and not chunks:  # an exception here (e.g. KeyboardInterrupt): no orphan
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
+            if not done:  # killed, or an exception here (e.g. KeyboardInterrupt): no orphan left
+                os.kill(pid, signal.SIGKILL)
             os.waitpid(pid, 0)
         if killed:
             raise SolverKilled(f"no answer {KILL_GRACE:g} s after the stop: killed")
-        if not chunks:
+        if not any(chunks):
             raise SolverInterrupt("the solver process ended without a result")
         kind, out = pickle.loads(b"".join(chunks))
         if kind == "raised":
@@ -375,6 +372,8 @@ class Problem:
                 out = self._run_in_child(budget)
             else:
                 with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
+                    if budget.reason:  # a stop that came before the handler could raise
+                        raise SolverInterrupt(budget.reason)
                     out = self._run()
             x, f, g, lx, lg, status, success, iters = out
             if budget is not None and (budget.reason or status == "Maximum_WallTime_Exceeded"):
