@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from cr_opt.budget import Budget, SolverInterrupt
+from cr_opt.budget import Budget, SolverInterrupt, interrupt_on_signals
 from cr_opt.config import OptConfig
 
 INF = np.inf
@@ -307,12 +307,9 @@ class Problem:
             code = 1
             try:
                 os.close(rfd)
-                for s in (signal.SIGINT, signal.SIGTERM):
-                    signal.signal(s, lambda num, _f: budget.interrupt(signal.Signals(num).name))
-                signal.signal(signal.SIGALRM, lambda _n, _f: budget._timeout())
-                signal.setitimer(signal.ITIMER_REAL, max(budget.remaining(), 1e-3))
-                try:
-                    with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
+                try:  # the budget's own handlers (timers are not inherited; the parent's may differ)
+                    with interrupt_on_signals(budget), budget.alarm(), budget.solver_call(), \
+                            _filtered_stderr("KeyboardInterruptException"):
                         if budget.reason:  # a stop that came before the handlers could raise
                             raise SolverInterrupt(budget.reason)
                         out = ("ok", self._run())
