@@ -28,7 +28,7 @@ EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 # config options with their own flags: flag dest -> OptConfig field
 FLAG_FIELDS = {"dt": "dt", "d_min": "d_min", "linear_solver": "linear_solver", "cost": "cost",
                "max_iter": "max_iter", "final": "final", "Ts_bar": "Ts_bar", "shrink": "shrink",
-               "time_limit": "time_limit"}
+               "time_limit": "time_limit", "step_time": "step_time"}
 
 
 class UsageError(Exception):
@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-iter", dest="max_iter", type=int, help="IPOPT iteration cap per solve")
     s.add_argument("--Ts-bar", dest="Ts_bar", type=float, help="RL-step time of the single-car stages [s]")
     s.add_argument("--shrink", type=float, help="inward shrink of the strategy-guided squares [m]")
+    s.add_argument("--step-time", dest="step_time", choices=("shared", "per_step"),
+                   help="joint stage: one shared Ts (the paper) or one time per grid step, shared by the cars")
     s.add_argument("--on-arrival", dest="on_arrival", choices=("stay", "leave"),
                    help="override every car's arrival mark (default: the scenario's)")
     s.add_argument("--car", default="first", help="car(s) for the progressive-steps figure: an id, "
@@ -353,7 +355,11 @@ def summary_lines(result, files: list[Path], warnings: list[str]) -> list[str]:
     out = [f"== cr-opt: {sc.name}, {sc.n_vehicles} car(s), strategies from "
            f"{result.strategies.source.get('kind', '?')} ==",
            f"status   {result.status}   (final trajectories from stage {result.stage or 'n/a'})",
-           f"Ts       {f'{result.Ts:.4f} s' if result.Ts else 'n/a'}   wall time {result.wall_seconds:.2f} s",
+           f"Ts       {f'{result.Ts:.4f} s' if result.Ts else 'n/a'}"
+           f"{'' if not result.step_times else ' (the longest step)'}   wall time {result.wall_seconds:.2f} s",
+           *([] if not result.step_times else
+             ["steps    " + " ".join(f"{x:.2f}" for x in result.step_times)
+              + f" s, {sum(result.step_times):.1f} s in all"]),
            "cars", *car_table(sc, result.trajectories, steps, result.verification),
            "stages", *stage_table([s.to_dict() for s in result.stages])]
     failed = [s for s in result.stages if not s.success]
@@ -393,6 +399,8 @@ def cmd_verify(args: argparse.Namespace) -> int:
     tr = _load(args.trajectories)
     d_min = args.d_min if args.d_min is not None else float((tr.config or {}).get("d_min", 0.05))
     hold = tr.input_hold.get("period")
+    if hold is None and tr.input_hold.get("starts") is not None:
+        hold = tr.input_hold["starts"]
     if args.hold_period is not None:
         if args.hold_period == "sample":
             hold = None
@@ -405,7 +413,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
                 raise UsageError(f"--hold-period {args.hold_period!r}: expected seconds > 0 or 'sample'") from None
     from cr_opt.solve import verification
 
-    rep = verification(tr.scenario, tr.vehicles, d_min, tr.Ts, hold)
+    rep = verification(tr.scenario, tr.vehicles, d_min, min(tr.step_times) if tr.step_times else tr.Ts, hold)
     if rep is None:
         print(f"{args.trajectories}: status {tr.status}, no trajectories to verify")
         return EXIT_FAIL
@@ -414,7 +422,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     else:
         print(f"{args.trajectories}: {tr.scenario.name}, status {tr.status}, Ts "
               f"{'n/a' if tr.Ts is None else f'{tr.Ts:.4f} s'}, dt {tr.dt} s, inputs held "
-              f"{'per sample' if hold is None else f'per {hold:.4f} s'}")
+              f"{'per sample' if hold is None else 'per finite element' if isinstance(hold, list) else f'per {hold:.4f} s'}")
         steps = {int(v["id"]): len(v["states"]) - 1 for v in (tr.strategies or {}).get("vehicles", [])
                  if isinstance(v, dict) and isinstance(v.get("states"), list) and "id" in v}
         for line in car_table(tr.scenario, tr.vehicles, steps, rep):

@@ -65,13 +65,44 @@ def n_points(n_elements: int, degree: int) -> int:
     return n_elements * degree + 1
 
 
-def point_times(n_elements: int, degree: int, h: float) -> np.ndarray:
-    """Times of the columns of Z."""
-    rd = radau(degree)
-    t = [0.0]
-    for j in range(n_elements):
-        t.extend(h * (j + rd.tau[1:]))
-    return np.array(t)
+def element_lengths(h, n_elements: int) -> np.ndarray:
+    """Each element's length in seconds: ``h`` is one length for all, or one per element."""
+    h = np.asarray(h, float).ravel()
+    if h.size == 1:
+        return np.full(n_elements, float(h[0]))
+    if h.size < n_elements:
+        raise ValueError(f"element lengths: {h.size} given for {n_elements} elements")
+    return h[:n_elements]
+
+
+def step_element_lengths(step_times, n_steps: int, elements_per_step: int) -> np.ndarray:
+    """Element lengths of a car with ``n_steps`` grid steps: step k's time split over its elements
+    (``step_times``: one time for every step, or one per step, at least n_steps of them)."""
+    T = element_lengths(step_times, n_steps) if n_steps else np.zeros(0)
+    return np.repeat(T / elements_per_step, elements_per_step)
+
+
+def u_to_t(u, h, n_elements: int) -> np.ndarray:
+    """Element coordinates to seconds (piecewise linear; held after the horizon)."""
+    hh = element_lengths(h, n_elements)
+    b = np.concatenate([[0.0], np.cumsum(hh)])
+    u = np.clip(np.asarray(u, float), 0.0, n_elements)
+    j = np.clip(np.floor(u + 1e-12).astype(int), 0, max(n_elements - 1, 0))
+    return b[j] + (u - j) * (hh[j] if n_elements else 0.0)
+
+
+def t_to_u(t, h, n_elements: int) -> np.ndarray:
+    """Seconds to element coordinates (clipped to the horizon)."""
+    hh = element_lengths(h, n_elements)
+    b = np.concatenate([[0.0], np.cumsum(hh)])
+    t = np.clip(np.asarray(t, float), 0.0, b[-1])
+    j = np.clip(np.searchsorted(b, t + 1e-9 * max(b[-1], 1.0), side="right") - 1, 0, n_elements - 1)
+    return j + (t - b[j]) / hh[j]
+
+
+def point_times(n_elements: int, degree: int, h) -> np.ndarray:
+    """Times of the columns of Z (``h``: one element length, or one per element)."""
+    return u_to_t(column_u(n_elements, degree), h, n_elements)
 
 
 @lru_cache(maxsize=64)
@@ -91,43 +122,74 @@ def _held(U, degree: int):
     return U[:, [j for j in range(N) for _ in range(degree)]]
 
 
+def _numel(h) -> int:
+    return int(h.numel()) if hasattr(h, "numel") else int(np.size(h))
+
+
+def horizon(h, N: int):
+    """The total time of N elements (``h``: one length, or one per element; numbers or symbols)."""
+    return h * N if _numel(h) == 1 else ca.sum1(ca.vec(h)) if isinstance(h, (ca.SX, ca.MX, ca.DM)) \
+        else float(np.sum(h))
+
+
+def _per_root(h, N: int, degree: int):
+    """h at every root column: one length for all elements (returned as is), or one per element (N numbers
+    or symbols) repeated at each of its d roots, as a (1, N d) row."""
+    n = _numel(h)
+    if n == 1:
+        return h
+    if n != N:
+        raise ValueError(f"element lengths: {n} given for {N} elements")
+    h = ca.reshape(h, 1, N) if isinstance(h, (ca.SX, ca.MX, ca.DM)) else ca.DM(np.reshape(h, (1, N)))
+    return h[:, [j for j in range(N) for _ in range(degree)]]
+
+
 def dynamics_residuals(Z, U, h, f: ca.Function, degree: int):
-    """Collocation equations, one matrix (nx, N d) that must be 0: sum_r C[r, c] Z_r - h f(Z_c, U_j) on
+    """Collocation equations, one matrix (nx, N d) that must be 0: sum_r C[r, c] Z_r - h_j f(Z_c, U_j) on
     every element j and root c.
 
-    Z: (nx, N d + 1) symbols, U: (nu, N), h: a number or a symbol (the joint stage's Ts / E)."""
+    Z: (nx, N d + 1) symbols, U: (nu, N), h: a number or a symbol (the joint stage's Ts / E), or one per
+    element (one step time per grid step)."""
     N = U.shape[1]
     if N == 0:
         return ca.SX(Z.shape[0], 0)
-    F = f.map(N * degree)
-    return ca.mtimes(Z, _derivative_matrix(N, degree)) - h * F(Z[:, 1:], _held(U, degree))
+    rhs = f.map(N * degree)(Z[:, 1:], _held(U, degree))
+    hr = _per_root(h, N, degree)
+    scaled = hr * rhs if _numel(hr) == 1 else ca.repmat(hr, Z.shape[0], 1) * rhs
+    return ca.mtimes(Z, _derivative_matrix(N, degree)) - scaled
 
 
 def quadrature(Z, U, h, L: ca.Function, degree: int):
-    """Integral of the running cost L(z, u) with the Radau weights."""
+    """Integral of the running cost L(z, u) with the Radau weights (``h`` as in dynamics_residuals)."""
     N = U.shape[1]
     if N == 0:
         return 0
-    w = np.tile(radau(degree).B, N)
-    return h * ca.dot(ca.DM(w), ca.vec(L.map(N * degree)(Z[:, 1:], _held(U, degree))))
+    w = ca.DM(np.tile(radau(degree).B, N)).T
+    vals = L.map(N * degree)(Z[:, 1:], _held(U, degree))
+    return ca.sum2(w * _per_root(h, N, degree) * vals)
 
 
-def evaluate(Z: np.ndarray, U: np.ndarray, h: float, degree: int,
-             t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Evaluate the collocation polynomials (states) and the held inputs at arbitrary times t in
-    [0, N h] (clipped): returns (nx, len(t)) and (nu, len(t)). At an element boundary the input of the
-    element that starts there is returned (the last element's at the very end)."""
+def evaluate_u(Z: np.ndarray, U: np.ndarray, degree: int, u) -> tuple[np.ndarray, np.ndarray]:
+    """The collocation polynomials (states) and the held inputs at element coordinates u in [0, N]
+    (clipped): (nx, len(u)) and (nu, len(u)). At an element boundary the input of the element that starts
+    there is returned (the last element's at the very end)."""
     rd = radau(degree)
     d = degree
     Z, U = np.asarray(Z, float), np.asarray(U, float)
     N = U.shape[1]
-    t = np.clip(np.asarray(t, float), 0.0, N * h)
-    j = np.clip(np.floor(t / h + 1e-9).astype(int), 0, N - 1)
-    s = t / h - j
+    u = np.clip(np.asarray(u, float), 0.0, N)
+    j = np.clip(np.floor(u + 1e-9).astype(int), 0, N - 1)
+    s = u - j
     basis = rd.lagrange(s)  # (n, d+1)
     idx = j[:, None] * d + np.arange(d + 1)[None, :]  # (n, d+1) columns of each element
     states = np.einsum("nr,xnr->xn", basis, Z[:, idx])
     return states, U[:, j]
+
+
+def evaluate(Z: np.ndarray, U: np.ndarray, h, degree: int, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`evaluate_u` at times t in seconds (``h``: one element length, or one per element)."""
+    N = np.asarray(U).shape[1]
+    return evaluate_u(Z, U, degree, t_to_u(t, h, N))
 
 
 def column_u(n_elements: int, degree: int) -> np.ndarray:

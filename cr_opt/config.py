@@ -12,6 +12,7 @@ from typing import Any
 
 COSTS = ("paper", "authors")
 FINALS = ("paper", "authors")
+STEP_TIMES = ("shared", "per_step")
 LINEAR_SOLVERS = ("mumps", "spral")  # what the casadi wheel ships; HSL is absent (and probing it can crash)
 MU_STRATEGIES = ("adaptive", "monotone")
 
@@ -37,7 +38,10 @@ class OptConfig:
     longer factors it has not tried (``obca_retry``), from its guided path driven slower; once the step check
     has found each of its steps drivable alone, from those steps' solutions instead, and last at the
     slowest step time ``Ts_bounds[1]``, at which they were found drivable. The joint stage
-    starts from the longest such step time with every car's warm start rescaled to it.
+    starts from the longest such step time with every car's warm start rescaled to it. ``step_time``
+    ``"shared"`` frees that one Ts (the paper); ``"per_step"`` gives each grid step its own time T_k, in
+    Ts_bounds and shared by every car at that step, so the cars stay synchronised at the step boundaries as
+    the strategies require, while a slow step (a car reversing out of a slot) no longer slows every other.
 
     Cost ``"paper"``: the stage cost c = delta^2 + v^2 omega^2 + a^2 + 1 integrated over each car's horizon.
     The paper writes the first term as "psi^2"; it is the steering angle delta^2 (the authors' code
@@ -66,6 +70,7 @@ class OptConfig:
     elements_per_step: int = 5
     Ts_bar: float = 3.0
     Ts_bounds: tuple[float, float] = (0.5, 10.0)
+    step_time: str = "shared"  # joint stage: "shared" (the paper's one Ts) or "per_step" (one per grid step)
     guided_retry: tuple[float, ...] = (1.5, 2.0)  # Ts_bar factors (within Ts_bounds) for a failed guided car
     shrink: float = 0.5
     d_min: float = 0.05
@@ -177,6 +182,7 @@ class OptConfig:
                 or not all(isinstance(q, (int, float)) and not isinstance(q, bool) and q > 0 for q in r)):
             raise OptConfigError("guided_retry", f"expected a list of positive factors, got {r!r}")
         self.guided_retry = tuple(float(q) for q in r)
+        choice("step_time", STEP_TIMES)
         choice("cost", COSTS)
         choice("final", FINALS)
         choice("linear_solver", LINEAR_SOLVERS)

@@ -61,9 +61,31 @@ class PlotData:
     shrink: float = 0.5
     failed: dict[tuple[str, int | None], str] = field(default_factory=dict)  # (stage, car) -> IPOPT status
     source_stage: str | None = None  # the stage the final trajectories come from
+    step_times: list[float] | None = None  # one duration per grid step (else every step lasts Ts)
 
     def end_time(self) -> float:
         return max((tr.end_time for tr in self.trajectories.values()), default=0.0)
+
+    @property
+    def clock(self) -> float | list[float] | None:
+        """How long the grid steps last: the step times, or the one Ts (None: unknown)."""
+        return self.step_times or self.Ts
+
+    def clock_label(self) -> str:
+        if self.step_times:
+            return f"step times {min(self.step_times):.2f}-{max(self.step_times):.2f} s"
+        return f"Ts = {self.Ts:.3f} s" if self.Ts else "Ts n/a"
+
+
+def step_boundaries(clock, T: float) -> list[float]:
+    """The times t_k at which grid step k ends (t_0 = 0), up to T: k Ts for one step time ``clock``, or the
+    running sums of per-step durations."""
+    if not clock or T <= 0:
+        return [0.0]
+    if np.ndim(clock):
+        ends = np.concatenate([[0.0], np.cumsum(np.asarray(clock, float))])
+        return [float(x) for x in ends if x <= T + 1e-6]
+    return [k * float(clock) for k in range(int(round(T / float(clock))) + 1)]
 
 
 def source_stage(result: OptResult) -> str | None:
@@ -107,7 +129,8 @@ def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
     src = source_stage(obj) if isinstance(obj, OptResult) else (getattr(obj, "extra", {}) or {}).get("source_stage")
     return PlotData(scenario=obj.scenario, trajectories=dict(trajs), Ts=obj.Ts, status=obj.status, states=states,
                     progressive=dict(obj.progressive or {}), Ts_bar=float(cfg.get("Ts_bar", 3.0)),
-                    shrink=float(cfg.get("shrink", 0.5)), failed=failed, source_stage=src)
+                    shrink=float(cfg.get("shrink", 0.5)), failed=failed, source_stage=src,
+                    step_times=getattr(obj, "step_times", None))
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -203,15 +226,15 @@ def draw_squares(ax, scenario: Scenario, vid: int, states: list[Pose2], shrink: 
                 color=dark, ha="left", va="top", zorder=1.7)
 
 
-def _step_index(tr: CarTrajectory, Ts: float) -> list[int]:
-    """Sample indices nearest to t = k Ts, k = 0..K."""
-    K = int(round(tr.end_time / Ts))
-    return [int(np.argmin(np.abs(tr.t - min(k * Ts, tr.end_time)))) for k in range(K + 1)]
+def _step_index(tr: CarTrajectory, clock) -> list[int]:
+    """Sample indices nearest to the ends of the grid steps (``clock``: Ts, or the step times)."""
+    return [int(np.argmin(np.abs(tr.t - min(t, tr.end_time)))) for t in step_boundaries(clock, tr.end_time)]
 
 
-def draw_path(ax, scenario: Scenario, tr: CarTrajectory, step_time: float | None, *, lw: float = 1.6,
+def draw_path(ax, scenario: Scenario, tr: CarTrajectory, step_time, *, lw: float = 1.6,
               axles: bool = True) -> None:
-    """Rear-axle path; at t = k Ts the rear axle (with heading arrow) and the front axle."""
+    """Rear-axle path; at the end of every grid step (``step_time``: Ts, or the step times) the rear axle
+    (with heading arrow) and the front axle."""
     color = car_color(scenario, tr.id)
     dark = car_color(scenario, tr.id, dark=True)
     ax.plot(tr.x, tr.y, color=dark, lw=lw, zorder=4, solid_capstyle="round")
@@ -316,7 +339,7 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
         bad = data.failed.get((key, vid))
         panels.append((title + (f"\n(not converged: {bad})" if bad else ""),
                        data.progressive.get(key, {}).get(vid), data.Ts_bar))
-    final_ts = data.Ts if data.Ts else data.Ts_bar
+    final_ts = data.clock or data.Ts_bar
     src = f" (stage {data.source_stage})" if data.source_stage not in (None, "joint") else ""
     panels.append(("Poses along the trajectory" + src, final, final_ts))
     trs = [p[1] for p in panels if p[1] is not None]
@@ -353,7 +376,7 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
         if n % 2 == 0:
             ax.set_ylabel("y [m]", fontsize=8)
     fig.suptitle(f"{sc.name}: progressive steps for car {vid}   (squares shrunk by {data.shrink:g} m; "
-                 f"rear axle = arrow, front axle = dot at t = k Ts)", fontsize=10)
+                 f"rear axle = arrow, front axle = dot at the end of each grid step)", fontsize=10)
     return _save(fig, path)
 
 
@@ -374,13 +397,14 @@ def pose_at(tr: CarTrajectory, t: float) -> tuple[float, float, float]:
 
 
 def snapshot_times(data: PlotData, n: int = 4) -> list[float]:
-    """n times from start to end, on RL steps k Ts where possible."""
+    """n times from start to end, on the ends of grid steps where possible."""
     T = data.end_time()
-    if data.Ts and T > 0:
-        K = int(round(T / data.Ts))
+    if data.clock and T > 0:
+        ends = step_boundaries(data.clock, T)
+        K = len(ends) - 1
         if K >= n - 1:
             ks = sorted({int(round(j * K / (n - 1))) for j in range(n)})
-            return [min(k * data.Ts, T) for k in ks]
+            return [min(ends[k], T) for k in ks]
     return [T * j / (n - 1) for j in range(n)]
 
 
@@ -406,8 +430,8 @@ def draw_scene(ax, data: PlotData, t: float, *, trails: bool = True, ghosts: boo
         m = tr.t <= t + 1e-9
         if trails and m.sum() > 1:
             art += ax.plot(tr.x[m], tr.y[m], color=dark, lw=1.1, alpha=0.9, zorder=2.8)
-        if ghosts and data.Ts:
-            for k in _step_index(tr, data.Ts):
+        if ghosts and data.clock:
+            for k in _step_index(tr, data.clock):
                 if tr.t[k] < t - 1e-6:
                     art += draw_car(ax, sc, v.id, tr.x[k], tr.y[k], tr.psi[k], alpha=0.12, lw=0.4, zorder=2.2,
                                     arrow=False)
@@ -435,7 +459,9 @@ def plot_snapshots(data: PlotData, path: str | Path, times: list[float] | None =
     for ax, t in zip(axes.flat, times, strict=False):
         draw_scene(ax, data, t)
         set_view(ax, box)
-        k = f", k = {t / data.Ts:.3g}" if data.Ts else ""
+        ends = step_boundaries(data.clock, data.end_time())
+        on = [k for k, e in enumerate(ends) if abs(e - t) < 1e-6]
+        k = f", k = {on[0]}" if data.clock and on else ""
         ax.set_title(f"t = {t:.2f} s{k}", fontsize=10)
     for ax in list(axes.flat)[len(times):]:
         ax.axis("off")
@@ -444,8 +470,8 @@ def plot_snapshots(data: PlotData, path: str | Path, times: list[float] | None =
     handles.append(Rectangle((0, 0), 1, 1, facecolor=OBSTACLE_COLOR, label="obstacles"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False,
                bbox_to_anchor=(0.5, -0.04))
-    Ts = f"Ts = {data.Ts:.3f} s" if data.Ts else "Ts n/a"
-    fig.suptitle(f"{sc.name}: snapshots ({data.status}, {Ts}; dashed squares = goal cells)", fontsize=11)
+    fig.suptitle(f"{sc.name}: snapshots ({data.status}, {data.clock_label()}; dashed squares = goal cells)",
+                 fontsize=11)
     return _save(fig, path)
 
 
@@ -468,9 +494,8 @@ def plot_profiles(data: PlotData, path: str | Path) -> Path:
         for lim in (lo, hi):
             ax.axhline(lim, color="#c0392b", lw=0.9, ls="--", zorder=1)
         ax.axhline(0, color="#999999", lw=0.5, zorder=1)
-        if data.Ts:
-            for k in range(1, int(T / data.Ts + 1e-9) + 1):
-                ax.axvline(k * data.Ts, color="#cccccc", lw=0.5, ls=":", zorder=0.5)
+        for tk in step_boundaries(data.clock, T)[1:]:
+            ax.axvline(tk, color="#cccccc", lw=0.5, ls=":", zorder=0.5)
         for v in sc.vehicles:
             tr = data.trajectories.get(v.id)
             if tr is None:
@@ -482,7 +507,7 @@ def plot_profiles(data: PlotData, path: str | Path) -> Path:
         ax.grid(alpha=0.25, lw=0.5)
         ax.tick_params(labelsize=8)
     axes[0].legend(loc="upper right", ncol=len(sc.vehicles), fontsize=8, framealpha=0.9)
-    axes[-1].set_xlabel("t [s]" + ("   (dotted: RL steps k Ts)" if data.Ts else ""), fontsize=9)
+    axes[-1].set_xlabel("t [s]" + ("   (dotted: ends of the grid steps)" if data.clock else ""), fontsize=9)
     axes[-1].set_xlim(0, max(T, 1e-6))
     fig.suptitle(f"{sc.name}: states and inputs (dashed: limits)", fontsize=11)
     return _save(fig, path)

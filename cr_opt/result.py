@@ -70,7 +70,8 @@ class OptResult:
     scenario: Scenario
     strategies: Strategies
     status: str  # "solved" or "failed:<stage>"
-    Ts: float | None  # the shared sampling time of the last solved stage (one RL step lasts Ts seconds)
+    Ts: float | None  # the shared sampling time of the last solved stage (one RL step lasts Ts seconds);
+    # with one step time per grid step, the longest of them
     dt: float  # resample step of the arrays
     stages: list[StageRecord]
     trajectories: dict[int, CarTrajectory]  # the best trajectories reached, resampled at dt
@@ -78,6 +79,8 @@ class OptResult:
     verification: dict[str, Any] | None = None
     stage: str | None = None  # the stage the final trajectories come from
     input_period: float | None = None  # inputs are held constant per this many seconds (None: per sample)
+    step_times: list[float] | None = None  # one duration per grid step (OptConfig.step_time "per_step")
+    input_starts: list[float] | None = None  # with step_times: the start times of the held inputs' intervals
     warnings: list[str] = field(default_factory=list)
     problems: list[dict[str, Any]] = field(default_factory=list)  # named causes: {car, step, reason}
     wall_seconds: float = 0.0

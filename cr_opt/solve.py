@@ -31,11 +31,20 @@ from dataclasses import replace
 import numpy as np
 
 from cr_opt.budget import Budget
-from cr_opt.collocation import evaluate
+from cr_opt.collocation import element_lengths, evaluate, horizon, step_element_lengths, u_to_t
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
 from cr_opt.result import SIGNALS, CarTrajectory, OptResult, StageRecord
-from cr_opt.stages.joint import JointInit, build_joint, build_pair_dual, dense_check, pair_selection, tight_points
+from cr_opt.stages.joint import (
+    JointInit,
+    build_joint,
+    build_pair_dual,
+    dense_check,
+    pair_selection,
+    joint_steps,
+    step_times_of,
+    tight_points,
+)
 from cr_opt.stages.nlp import STOPPED, Solution, use_budget
 from cr_opt.stages.obca import (
     PairDuals,
@@ -56,19 +65,35 @@ from cr_opt.strategies import Strategies
 Progress = Callable[[str], None]
 
 
-def resample(vid: int, Z: np.ndarray, U: np.ndarray, h: float, config: OptConfig) -> CarTrajectory:
-    """The collocation polynomials at t = 0, dt, 2 dt, ... and at the horizon N h itself (the last interval
-    may be shorter than dt, so the final state is exact)."""
-    T = U.shape[1] * h
-    t = np.arange(0.0, T + 1e-9, config.dt)
+def resample(vid: int, Z: np.ndarray, U: np.ndarray, h, config: OptConfig, dt: float | None = None) -> CarTrajectory:
+    """The collocation polynomials at t = 0, dt, 2 dt, ... and at the horizon itself (the last interval
+    may be shorter than dt, so the final state is exact). ``h``: one element length, or one per element;
+    ``dt`` defaults to config.dt."""
+    dt = config.dt if dt is None else dt
+    N = U.shape[1]
+    T = horizon(element_lengths(h, N), N) if N else 0.0
+    t = np.arange(0.0, T + 1e-9, dt)
     if T - t[-1] > 1e-9:
         t = np.append(t, T)
-    if U.shape[1] == 0:
+    if N == 0:
         z = np.repeat(Z[:, :1], len(t), axis=1)
         u = np.zeros((2, len(t)))
     else:
         z, u = evaluate(Z, U, h, config.degree, t)
     return CarTrajectory(vid, t, *z, *u)
+
+
+def output_dt(config: OptConfig, Ts) -> float:
+    """The resample step: config.dt, or finer where a step is shorter than 20 of them (the verification's
+    sampling rule; ``Ts``: one step time, or one per grid step)."""
+    from cr_opt.verify import SAMPLES_PER_STEP
+
+    return min(config.dt, float(np.min(Ts)) / SAMPLES_PER_STEP)
+
+
+def car_elements(g: CarGuide, config: OptConfig, Ts) -> np.ndarray:
+    """Car g's element lengths under ``Ts`` (one step time, or one per grid step)."""
+    return step_element_lengths(Ts, g.K, config.elements_per_step)
 
 
 def _bezier_trajectory(scenario, g: CarGuide, config: OptConfig) -> CarTrajectory:
@@ -197,6 +222,14 @@ def _stages(run: _Run) -> bool:
     run.best = ("bezier", dict(progressive["bezier"]), config.Ts_bar)
 
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
+    per_step = config.step_time == "per_step"
+    # per car: how long each of its grid steps lasts in its latest single-car solve (free in the OBCA stage
+    # with per-step times; else its Ts_bar)
+    car_T = {i: np.full(guides[i].K, config.Ts_bar) for i in ids}
+
+    def steps_of(i: int, sol: Solution, cfg: OptConfig) -> np.ndarray:
+        T = sol.values.get(f"c{i}T")
+        return np.asarray(T, float).ravel() if T is not None else np.full(guides[i].K, cfg.Ts_bar)
 
     def single_stage(name: str, build, retry=None, blame_first=None, refine=None) -> tuple[dict, dict, dict, bool]:
         """Every car's solve, retried with longer steps (``retry``: Ts_bar factors, or car -> factors)
@@ -207,6 +240,8 @@ def _stages(run: _Run) -> bool:
 
         def attempt(i: int, cfg: OptConfig, **extra) -> Solution:
             sol = _clear(build(i, cfg).solve(), config)
+            if f"c{i}T" in sol.values:  # the car's own step times (free in the per-step OBCA stage)
+                extra = {**extra, "step_times": _clock_json(steps_of(i, sol, cfg))}
             record(name, sol, i, Ts=cfg.Ts_bar, **extra)
             return refine(i, sol, cfg) if refine is not None and sol.success else sol
 
@@ -227,26 +262,39 @@ def _stages(run: _Run) -> bool:
                 if sol2.success:
                     break
             Z[i], U[i], sols[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"], sol
+            car_T[i] = steps_of(i, sol, car_cfg[i])
             ok &= sol.success
-            progressive[name][i] = resample(i, Z[i], U[i], car_cfg[i].Ts_bar / config.elements_per_step, config)
+            progressive[name][i] = resample(i, Z[i], U[i], car_elements(guides[i], config, car_T[i]), config,
+                                            output_dt(config, car_T[i]) if car_T[i].size else None)
         return Z, U, sols, ok
 
-    def stage_Ts() -> float:
-        return max(c.Ts_bar for c in car_cfg.values())
+    def stage_clock():
+        """One clock for every car: the longest step time of any car (shared), or per grid step the longest
+        of the cars' times for that step (per_step)."""
+        if not per_step:
+            return max(c.Ts_bar for c in car_cfg.values())
+        T = np.zeros(joint_steps(guides))
+        for i in ids:
+            T[:guides[i].K] = np.maximum(T[:guides[i].K], car_T[i])
+        return np.where(T > 0, T, config.Ts_bar)
+
+    def on_clock(i: int, Z: np.ndarray, U: np.ndarray, clock) -> tuple[np.ndarray, np.ndarray]:
+        """Car i's path in element units, driven on ``clock`` instead of its own step times."""
+        return retimed(Z, U, car_elements(guides[i], config, car_T[i]) / car_elements(guides[i], config, clock))
 
     def common(Z: dict, U: dict) -> dict[int, CarTrajectory]:
-        """A single-car stage's trajectories, every car driven at the longest step time (stage_Ts): one
-        clock for the result, as its verification and input hold period assume."""
-        T = stage_Ts()
-        return {i: resample(i, *retimed(Z[i], U[i], car_cfg[i].Ts_bar / T), T / config.elements_per_step, config)
-                for i in ids}
+        """A single-car stage's trajectories, every car driven on one clock (stage_clock), as the result's
+        verification and input hold assume."""
+        T = stage_clock()
+        return {i: resample(i, *on_clock(i, Z[i], U[i], T), car_elements(guides[i], config, T), config,
+                            output_dt(config, T)) for i in ids}
 
     # 2. strategy-guided, per car, fixed Ts (retried with longer steps where it fails)
     Zg, Ug, gsols, ok = single_stage(
         "guided", lambda i, cfg: build_guided(scenario, guides[i], cfg, bezier_states(scenario, guides[i], cfg)),
         config.guided_retry)
     if ok:
-        run.best = ("guided", common(Zg, Ug), stage_Ts())
+        run.best = ("guided", common(Zg, Ug), stage_clock())
     _blame_steps(run, [i for i in ids if not gsols[i].success], "guided", obstacles=False,
                  Z=Zg, Ts={i: car_cfg[i].Ts_bar for i in ids})
 
@@ -280,7 +328,8 @@ def _stages(run: _Run) -> bool:
             U0 = guess_inputs(Z0, cfg, cfg.Ts_bar / config.elements_per_step)
         else:
             Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
-        return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i])
+        return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i],
+                          **({"free_steps": True} if per_step else {}))
 
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
         _blame_steps(run, [i], "obca", obstacles=True, Z={i: sol.values[f"c{i}Z"]}, Ts={i: Ts})
@@ -313,8 +362,9 @@ def _stages(run: _Run) -> bool:
         an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
         for rnd in range(config.obca_refine_rounds if config.active_set else 0):
             Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
-            chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, cfg.Ts_bar, config, {}, {i: static_pts[i]},
-                              tag=OBCA_TAG + rnd)
+            T = steps_of(i, sol, cfg)
+            chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, T if T.size else cfg.Ts_bar, config, {},
+                              {i: static_pts[i]}, tag=OBCA_TAG + rnd)
             add = chk.new_static.get(i)
             if not add:
                 return sol
@@ -325,7 +375,8 @@ def _stages(run: _Run) -> bool:
             # the points stay for the car's retries, which start from start_path: their duals there too
             # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
             static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
-            sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals).solve(), config)
+            free = {"step_times": T, "free_steps": True} if per_step else {}
+            sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
             if not sol.success:  # it started inside the obstacle it met: start over from the start path
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
@@ -338,7 +389,7 @@ def _stages(run: _Run) -> bool:
 
     Zo, Uo, sols, ok = single_stage("obca", obca_problem, obca_retries, blame_first=blame_obca, refine=refine_obca)
     if ok:
-        run.best = ("obca", common(Zo, Uo), stage_Ts())
+        run.best = ("obca", common(Zo, Uo), stage_clock())
     _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
                  Z=Zo, Ts={i: car_cfg[i].Ts_bar for i in ids})
     for i in ids:
@@ -352,10 +403,10 @@ def _stages(run: _Run) -> bool:
 
     # 5-6. the common step time, the car-car duals and the joint stage (see _joint_stage); the sequential
     # stage first where it is on, else where the joint stage fails from the single-car solutions
-    Ts0 = stage_Ts()
+    Ts0 = stage_clock()
     Zc, Uc = {}, {}
-    for i in ids:  # the same path in element units, driven at the common step time
-        Zc[i], Uc[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
+    for i in ids:  # the same path in element units, driven on the common clock
+        Zc[i], Uc[i] = on_clock(i, Zo[i], Uo[i], Ts0)
     seq_clean = False
     if config.sequential and len(ids) > 1:
         seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
@@ -366,13 +417,13 @@ def _stages(run: _Run) -> bool:
         say(f"stage joint: {status}; retrying from the sequential stage")
         Zs, Us = {}, {}
         for i in ids:
-            Zs[i], Us[i] = retimed(Zo[i], Uo[i], car_cfg[i].Ts_bar / Ts0)
+            Zs[i], Us[i] = on_clock(i, Zo[i], Uo[i], Ts0)
         seq_clean = _seq_stage(run, Zs, Us, Ts0, static_pts, static_duals)
         joint_ok, status = _joint_stage(run, Zs, Us, Ts0, static_pts, static_duals, sols)
     if not joint_ok and seq_clean:  # the sequential trajectories are a solution too, at the common step time
         run.best = ("seq", progressive["seq"], Ts0)
         run.warnings.append(f"the joint stage did not converge ({status}); the trajectories are the sequential "
-                            f"stage's, at the common step time Ts = {Ts0:.3f} s")
+                            f"stage's, on the common clock ({_clock_text(Ts0)})")
         say(f"stage joint: {run.warnings[-1]}")
         return True
     return joint_ok
@@ -431,9 +482,10 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
             return False, status
-        Ts = float(sol.values["Ts"][0, 0])
-        h = Ts / config.elements_per_step
-        run.progressive["joint"] = {i: resample(i, Z[i], U[i], h, config) for i in ids}
+        Ts = step_times_of(sol)  # one, or one per grid step
+        dt = output_dt(config, Ts)
+        run.progressive["joint"] = {i: resample(i, Z[i], U[i], car_elements(guides[i], config, Ts), config, dt)
+                                    for i in ids}
         # even with violations left, a converged joint solve beats the earlier stages
         run.best = ("joint", run.progressive["joint"], Ts)
         chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
@@ -476,8 +528,8 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
     before it, wherever its trajectory comes within pair_margin of theirs (updates Z, U, and ``sols`` with
     the successful solves). True when every car ended collision-free with the cars before it."""
     scenario, config, guides = run.scenario, run.config, run.guides
-    cfg = replace(config, Ts_bar=Ts, max_iter=min(config.max_iter, SEQ_MAX_ITER))
-    h = Ts / config.elements_per_step
+    cfg = replace(config, Ts_bar=float(np.max(Ts)), max_iter=min(config.max_iter, SEQ_MAX_ITER))
+    dt = output_dt(config, Ts)
     run.progressive["seq"] = {}
     done: list[int] = []
     ok = True
@@ -489,13 +541,13 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
             duals = _pair_ws(run, Z, pts, name="seq_dual")
             sol = _clear(build_obca(scenario, guides[i], cfg, Z[i], U[i], static_pts[i], static_duals[i],
                                     others={j: Z[j] for j in done}, pair_points=pts, pair_duals=duals,
-                                    pair_soft=SEQ_SOFT).solve(), config)
-            run.record("seq", sol, i, Ts=Ts, pair_points=sum(map(len, pts.values())))
+                                    pair_soft=SEQ_SOFT, step_times=Ts).solve(), config)
+            run.record("seq", sol, i, Ts=_clock_json(Ts), pair_points=sum(map(len, pts.values())))
             if sol.success or sol.status == NOT_CLEAR:  # less overlap is a better start all the same
                 Z[i], U[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
                 sols[i] = sol
             ok &= sol.success
-        run.progressive["seq"][i] = resample(i, Z[i], U[i], h, config)
+        run.progressive["seq"][i] = resample(i, Z[i], U[i], car_elements(guides[i], config, Ts), config, dt)
         done.append(i)
     return ok
 
@@ -551,12 +603,18 @@ def _finite_car(tr: CarTrajectory) -> bool:
 
 def _finish(run: _Run, status: str, wall: float) -> OptResult:
     stage, trajectories, Ts = run.best if run.best is not None else (None, {}, None)
-    result = OptResult(scenario=run.scenario, strategies=run.strategies, status=status, Ts=Ts, dt=run.config.dt,
+    steps = None if Ts is None else np.asarray(Ts, float).ravel()
+    per_step = steps is not None and steps.size > 1
+    result = OptResult(scenario=run.scenario, strategies=run.strategies, status=status,
+                       Ts=None if steps is None else float(steps.max()),
+                       step_times=[float(x) for x in steps] if per_step else None,
+                       dt=run.config.dt if steps is None else output_dt(run.config, steps),
                        stages=run.records, trajectories=dict(trajectories), progressive=run.progressive,
                        stage=stage, wall_seconds=wall, problems=list(run.problems), warnings=list(run.warnings))
     finish(result, run.config)
-    run.say(f"result: {result.status} (trajectories from stage {stage}, Ts = "
-            f"{'n/a' if Ts is None else f'{Ts:.3f} s'}), {wall:.1f} s")
+    clock = ("n/a" if steps is None else f"{steps[0]:.3f} s" if not per_step else
+             f"{steps.min():.2f}-{steps.max():.2f} s per step, {steps.sum():.1f} s in all")
+    run.say(f"result: {result.status} (trajectories from stage {stage}, Ts = {clock}), {wall:.1f} s")
     return result
 
 
@@ -576,16 +634,21 @@ def finish(result: OptResult, config: OptConfig) -> OptResult:
             result.progressive[name] = {i: tr for i, tr in cars.items() if i not in badp}
             result.warnings.append(f"stage {name}: car(s) {badp} hold NaN/inf values and were left out")
     # the NLPs hold the inputs per finite element; the Bezier guess's are finite differences per sample
-    Ts = result.Ts
-    result.input_period = (None if result.stage in (None, "bezier") or Ts is None
-                           else float(Ts) / config.elements_per_step)
-    result.verification = verification(result.scenario, result.trajectories, config.d_min, Ts,
-                                       result.input_period)
+    Ts, E = result.Ts, config.elements_per_step
+    held = result.stage not in (None, "bezier") and Ts is not None
+    result.input_period = float(Ts) / E if held and not result.step_times else None
+    result.input_starts = None
+    if held and result.step_times:  # elements of unequal length: their start times, the same for every car
+        h = np.repeat(np.asarray(result.step_times, float) / E, E)
+        result.input_starts = [float(x) for x in u_to_t(np.arange(len(h)), h, len(h))]
+    shortest = None if Ts is None else float(min(result.step_times or [Ts]))  # 20 samples in the shortest step
+    result.verification = verification(result.scenario, result.trajectories, config.d_min, shortest,
+                                       result.input_period if result.input_starts is None else result.input_starts)
     return result
 
 
 def verification(scenario, trajectories: dict[int, CarTrajectory], d_min: float, Ts: float | None,
-                 period: float | None) -> dict | None:
+                 period) -> dict | None:
     """The independent check (:func:`cr_opt.verify.verify`), or a failed report that says why it could not
     run; None when there is nothing to verify."""
     from cr_opt.verify import VerifyInputError, verify
@@ -600,14 +663,36 @@ def verification(scenario, trajectories: dict[int, CarTrajectory], d_min: float,
                 "problems": [f"could not verify: {e}"], "error": str(e)}
 
 
-def retimed(Z: np.ndarray, U: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+def retimed(Z: np.ndarray, U: np.ndarray, r) -> tuple[np.ndarray, np.ndarray]:
     """The same path in element units with every element r times shorter in time: v * r, a * r^2,
-    omega * r (positions, headings and steering angles unchanged, the dynamics still hold)."""
+    omega * r (positions, headings and steering angles unchanged, the dynamics still hold). ``r`` may be
+    one ratio per element: each element is retimed by its own, and the speed at a boundary between
+    elements of different ratios takes the earlier one's (a warm start, not a solution, there)."""
     Z, U = Z.copy(), U.copy()
+    r = np.asarray(r, float)
+    if r.ndim:
+        N = U.shape[1]
+        d = (Z.shape[1] - 1) // max(N, 1)
+        col = np.concatenate([[0], np.repeat(np.arange(N), d)]) if N else np.zeros(1, int)
+        Z[3] *= r[col] if N else 1.0
+        U[0] *= r * r
+        U[1] *= r
+        return Z, U
     Z[3] *= r
     U[0] *= r * r
     U[1] *= r
     return Z, U
+
+
+def _clock_json(T):
+    """A clock for a stage record: one step time, or the list of them."""
+    T = np.asarray(T, float).ravel()
+    return float(T[0]) if T.size == 1 else [round(float(x), 4) for x in T]
+
+
+def _clock_text(T) -> str:
+    T = np.asarray(T, float).ravel()
+    return f"Ts = {T[0]:.3f} s" if T.size == 1 else f"step times {T.min():.2f}-{T.max():.2f} s"
 
 
 def _join(a, b):

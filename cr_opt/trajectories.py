@@ -9,8 +9,11 @@ resample step ``dt`` from t = 0; only the last step, which ends at the car's hor
 * ``strategies`` - the ``cr-strategies/1`` dict the trajectories were solved from;
 * ``config`` - the optimisation options used (``OptConfig.to_dict()``);
 * ``input_hold`` - how the input arrays are to be read between samples: ``{"period": h}`` when the inputs
-  are constant on intervals of h seconds from t = 0 (the NLP's finite elements), else ``{"period": null}``
-  (each sample holds until the next);
+  are constant on intervals of h seconds from t = 0 (the NLP's finite elements); ``{"period": null,
+  "starts": [0, t1, ...]}`` when those intervals differ in length (one step time per grid step); else
+  ``{"period": null}`` (each sample holds until the next);
+* ``step_times`` - with one step time per grid step (``OptConfig.step_time: per_step``), each grid step's
+  duration in seconds, the same for every car; ``Ts`` is then the longest of them (else null);
 * ``progressive`` - per intermediate stage, per car, the trajectory it reached (for the figures), with
   the same arrays rounded to 1e-4;
 * ``created`` - UTC time and the writer.
@@ -58,6 +61,7 @@ class Trajectories:
     strategies: dict[str, Any] | None = None
     config: dict[str, Any] | None = None
     input_hold: dict[str, Any] = field(default_factory=lambda: {"period": None})
+    step_times: list[float] | None = None
     progressive: dict[str, dict[int, CarTrajectory]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     source: str = "<dict>"
@@ -115,7 +119,9 @@ def result_to_dict(result: OptResult, *, config: dict[str, Any] | None = None,
         "verification": ver,
         "strategies": result.strategies.to_dict() if result.strategies is not None else None,
         "config": config,
-        "input_hold": {"period": input_period},
+        "input_hold": ({"period": input_period} if result.input_starts is None or input_period is not None
+                       else {"period": None, "starts": list(result.input_starts)}),
+        "step_times": None if result.step_times is None else [float(x) for x in result.step_times],
         "created": {"utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "by": "cr_opt"},
     }
     for k, v in (extra or {}).items():
@@ -261,6 +267,17 @@ def validate_trajectories_dict(data: Any, source: str = "<dict>") -> Trajectorie
     if not isinstance(hold, dict) or "period" not in hold:
         raise TrajectoriesError(source, "input_hold", f"expected {{period: seconds or null}}, got {hold!r}")
     _number(source, "input_hold.period", hold["period"], allow_none=True)
+    if hold.get("starts") is not None:
+        st = hold["starts"]
+        if (not isinstance(st, list) or not st or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                          for x in st)
+                or abs(st[0]) > 1e-9 or any(b <= a for a, b in zip(st, st[1:]))):
+            raise TrajectoriesError(source, "input_hold.starts", "expected start times increasing from 0",
+                                    "write them as cr_opt does, or drop the key")
+    steps = data.get("step_times")
+    if steps is not None and (not isinstance(steps, list) or not steps or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in steps)):
+        raise TrajectoriesError(source, "step_times", f"expected a list of positive seconds or null, got {steps!r}")
     progressive: dict[str, dict[int, CarTrajectory]] = {}
     prog = data.get("progressive") or {}
     if not isinstance(prog, dict):
@@ -273,10 +290,11 @@ def validate_trajectories_dict(data: Any, source: str = "<dict>") -> Trajectorie
             step = _infer_dt(v)
             tr = _car(source, f"progressive.{name}[{k}]", v, step, ids)
             progressive[name][tr.id] = tr
-    known = set(REQUIRED) | {"strategies", "config", "input_hold", "progressive"}
+    known = set(REQUIRED) | {"strategies", "config", "input_hold", "step_times", "progressive"}
     return Trajectories(scenario=scenario, status=status, Ts=Ts, dt=dt, vehicles=vehicles, stages=stages,
                         verification=ver, strategies=data.get("strategies"), config=data.get("config"),
-                        input_hold=dict(hold), progressive=progressive,
+                        input_hold=dict(hold), step_times=None if steps is None else [float(x) for x in steps],
+                        progressive=progressive,
                         extra={k: v for k, v in data.items() if k not in known}, source=source)
 
 

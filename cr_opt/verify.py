@@ -11,8 +11,8 @@ grids starting at t = 0) and ``d_min``. The checks:
   needs ``clearance >= d_min - clearance_tol`` (1e-3).
 * **bounds** - v, delta, a, omega and the rear-axle box, within ``bound_tol`` (1e-6).
 * **dynamics** - the inputs (a, omega) are held per sample (zero-order hold by default; ``hold_period``
-  holds them on intervals of that length from t = 0 instead, which is exact for the NLP's inputs, constant
-  per finite element; ``hold="foh"`` interpolates them linearly), v and delta are their exact integrals,
+  holds them on intervals of that length from t = 0 instead, or on intervals from the given start times
+  (elements of unequal length), which is exact for the NLP's inputs, constant per finite element; ``hold="foh"`` interpolates them linearly), v and delta are their exact integrals,
   and the kinematic bicycle
   ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
   ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
@@ -218,16 +218,22 @@ def check_bounds(scenario: Scenario, trajs: Mapping[int, CarTrajectory], tol: fl
 # ------------------------------------------------------------------------------------------------------
 # dynamics
 # ------------------------------------------------------------------------------------------------------
-def _held_pieces(t: np.ndarray, u: np.ndarray, period: float | None) -> tuple[np.ndarray, np.ndarray]:
+def _held_pieces(t: np.ndarray, u: np.ndarray, period) -> tuple[np.ndarray, np.ndarray]:
     """Piecewise-constant input: (breakpoints b_0 = t_0 < b_1 < ..., value on [b_j, b_j+1)).
 
     Without a period each sample holds its value until the next sample. With a period P the input is
     constant on [j P, (j + 1) P) and takes the value of the first sample at or after j P (the NLP holds its
-    inputs per finite element, and an element's boundaries need not lie on the sample grid).
+    inputs per finite element, and an element's boundaries need not lie on the sample grid). ``period`` may
+    also be the intervals' start times, increasing from 0 (elements of unequal length: one step time per
+    grid step).
     """
     if period is None:
         return t[:-1], u[:-1]
-    starts = np.arange(0.0, t[-1] - 1e-9, period)
+    if np.ndim(period):  # the intervals' start times (elements of unequal length)
+        starts = np.asarray(period, float)
+        starts = starts[starts < t[-1] - 1e-9]
+    else:
+        starts = np.arange(0.0, t[-1] - 1e-9, period)
     k = np.minimum(np.searchsorted(t, starts - 1e-9, side="left"), len(t) - 1)
     return starts, u[k]
 
@@ -244,7 +250,11 @@ def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", per
     """
     if hold not in HOLDS:
         raise ValueError(f"unknown hold {hold!r}: use one of {HOLDS}")
-    if period is not None and not period > 0:
+    if period is not None and np.ndim(period):
+        st = np.asarray(period, float)
+        if st.size == 0 or abs(st[0]) > 1e-9 or np.any(np.diff(st) <= 0):
+            raise ValueError("hold start times must increase from 0")
+    elif period is not None and not period > 0:
         raise ValueError(f"hold period must be positive, got {period}")
     t = np.asarray(tr.t, float)
     a, w = np.asarray(tr.a, float), np.asarray(tr.omega, float)
@@ -272,7 +282,8 @@ def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", per
         v, d = held(s)
         return [v * math.cos(z[2]), v * math.sin(z[2]), v * math.tan(d) / wheelbase]
 
-    step = float(np.min(seg)) if period is None else min(float(np.max(np.diff(t))), period)
+    step = float(np.min(seg)) if period is None else min(float(np.max(np.diff(t))), float(np.min(seg)) if
+                                                          np.ndim(period) else period)
     sol = solve_ivp(rhs, (t[0], t[-1]), [tr.x[0], tr.y[0], tr.psi[0]], method="DOP853", t_eval=t,
                     rtol=rtol, atol=atol, max_step=max(step, 1e-6) * 4)
     if not sol.success or sol.y.shape[1] != n:

@@ -433,3 +433,33 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     assert recs[1].extra.get("refine") == 1 and recs[2].extra.get("restart") is True
     assert r.status == "solved" and r.verified
     assert _clearance_static(s.scenario, r.progressive["obca"][car], stride=2) >= OptConfig().d_min - 1e-3
+
+
+def test_per_step_times_keep_the_cars_synchronised_and_verify():
+    # one step time per grid step: each step lasts its own T_k, the same for both cars; the strategy squares
+    # hold at the step ends, the inputs are held per (unequal) element, and the independent check passes
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    shared = solve(s, OptConfig(**CFG))
+    r = solve(s, OptConfig(step_time="per_step", **CFG))
+    assert shared.solved and r.solved and r.verified, r.verification["problems"]
+    K = max(s.horizon(i) for i in s.states)
+    T = np.asarray(r.step_times)
+    assert len(T) == K and np.all((T >= 0.5 - 1e-6) & (T <= 10 + 1e-6)) and r.Ts == pytest.approx(T.max())
+    assert T.max() - T.min() > 0.1  # the steps did not all take the same time
+    assert sum(T) < shared.Ts * K  # freeing the steps can only shorten the makespan, which the cost prices
+    ends = np.concatenate([[0.0], np.cumsum(T)])
+    sc = s.scenario
+    L = sc.cell_size
+    for i, tr in r.trajectories.items():
+        assert tr.t[-1] == pytest.approx(ends[s.horizon(i)])
+        for k, st in enumerate(s.states[i]):  # the rear axle in the back cell of step k at its end
+            x, y = np.interp(ends[k], tr.t, tr.x), np.interp(ends[k], tr.t, tr.y)
+            assert st.back[0] * L - 1e-3 <= x <= (st.back[0] + 1) * L + 1e-3, (i, k)
+            assert st.back[1] * L - 1e-3 <= y <= (st.back[1] + 1) * L + 1e-3, (i, k)
+    h = np.repeat(T / CFG["elements_per_step"], CFG["elements_per_step"])
+    assert r.input_period is None and r.input_starts == pytest.approx(list(np.cumsum(h) - h))
+    assert _clearance_pair(sc, r.trajectories[0], r.trajectories[1]) >= OptConfig().d_min - 1e-3
+    # the inputs integrate to the same path only when read per element: a planted uniform hold fails
+    from cr_opt.verify import verify
+    wrong = verify(sc, r.trajectories, d_min=0.05, Ts=float(T.min()), hold_period=float(T.mean()) / 2)
+    assert not wrong["passed"] and wrong["max_drift"] > r.verification["max_drift"]

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from cr_opt.collocation import dynamics_residuals, point_times, quadrature
+from cr_opt.collocation import dynamics_residuals, point_times, horizon, quadrature, step_element_lengths
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.model import NX, bicycle
@@ -47,7 +47,8 @@ def _intersect(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, f
 def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h, prefix: str,
             fixed_start: bool = True, final: bool = True) -> CarVars:
     """Collocated states and inputs of one car with its bounds, start, strategy-guided and final
-    constraints, and its running cost added to ``nlp.f``. ``h`` is the element length (number or symbol).
+    constraints, and its running cost added to ``nlp.f``. ``h`` is the element length (number or symbol), or
+    one per element (symbols: the joint stage's step times, one per grid step).
 
     ``fixed_start`` False: the start is only held to the squares of ``guide``'s first state, moving (a piece
     of a strategy); ``final`` False: no final condition (the piece ends moving in its last squares)."""
@@ -98,9 +99,11 @@ def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h,
     if N:
         nlp.f = nlp.f + quadrature(Z, U, h, running_cost(config), d)
         if config.cost == "authors":
-            nlp.f = nlp.f + (h * N) ** 2
+            nlp.f = nlp.f + horizon(h, N) ** 2
     return CarVars(guide, Z, U, N, zn, un)
 
 
-def car_times(guide: CarGuide, config: OptConfig, Ts: float) -> np.ndarray:
-    return point_times(guide.K * config.elements_per_step, config.degree, Ts / config.elements_per_step)
+def car_times(guide: CarGuide, config: OptConfig, Ts) -> np.ndarray:
+    """Times of the car's collocation columns (``Ts``: one step time, or one per grid step)."""
+    return point_times(guide.K * config.elements_per_step, config.degree,
+                       step_element_lengths(Ts, guide.K, config.elements_per_step))

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from cr_opt.collocation import column_u, evaluate, states_at
+from cr_opt.collocation import column_u, evaluate_u, states_at
 from cr_opt.config import OptConfig
 from cr_opt.geometry import body_polygons as body_vertices
 from cr_opt.geometry import polygon_distance
@@ -100,7 +100,17 @@ class JointInit:
     U: dict[int, np.ndarray]
     static: dict[int, StaticDuals | None]
     pairs: PairDuals | None
-    Ts: float
+    Ts: float | np.ndarray  # the shared step time, or one per grid step (config.step_time "per_step")
+
+
+def joint_steps(guides: dict[int, CarGuide]) -> int:
+    """The number of step times of a per-step joint problem: the longest horizon in grid steps (at least 1)."""
+    return max([1, *(g.K for g in guides.values())])
+
+
+def step_times_of(sol: Solution) -> np.ndarray:
+    """The joint solution's step times: one per grid step (a shared Ts gives one)."""
+    return np.asarray(sol.values["Ts"], float).ravel()
 
 
 def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConfig,
@@ -111,10 +121,15 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     every block it shares with this problem starts from its values and multipliers; ``multipliers`` (the
     single-car OBCA solutions) give only multipliers, for the blocks they share."""
     nlp = NLP("joint")
-    Ts = nlp.var("Ts", 1, 1, config.Ts_bounds[0], config.Ts_bounds[1], init.Ts)
-    h = Ts / config.elements_per_step
+    E = config.elements_per_step
+    K = joint_steps(guides) if config.step_time == "per_step" else 1
+    T0 = np.asarray(init.Ts, float).ravel()
+    T0 = T0 if T0.size == K else np.full(K, float(np.max(T0)))  # a shared Ts starts every step
+    Ts = nlp.var("Ts", 1, K, config.Ts_bounds[0], config.Ts_bounds[1], T0[None, :])
     Zsym = {}
     for i, g in guides.items():
+        # element j of step k lasts T_k / E: one per element when the step times are per step
+        h = Ts / E if K == 1 or not g.K else ca.reshape(ca.repmat(Ts[:, :g.K] / E, E, 1), 1, g.K * E)
         car = add_car(nlp, scenario, g, config, h, f"c{i}")
         Zsym[i] = car.Z
         add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,
@@ -230,18 +245,18 @@ class Check:
 
 
 def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np.ndarray],
-                U: dict[int, np.ndarray], Ts: float, config: OptConfig, pair_points: Points,
+                U: dict[int, np.ndarray], Ts, config: OptConfig, pair_points: Points,
                 static_points: dict[int, Points], tag: int = 1) -> Check:
     """Sample every car's collocation polynomials ``dense_check_points`` times per element, and at least
     every dt / 2; wherever a
     car-car or car-obstacle distance falls below d_min - 1e-3, those samples and the midpoints of their
     elements become new block points (tagged ``tag``), unless they have one already."""
     E, d = config.elements_per_step, config.degree
-    h = Ts / E
+    h = float(np.max(Ts)) / E  # the longest element (``Ts``: one step time, or one per grid step)
     n = max(config.dense_check_points, int(np.ceil(h / (0.5 * config.dt))))  # finer than the output grid
 
-    def bodies(i: int, u: np.ndarray) -> np.ndarray:  # evaluate() clips t to the horizon: the stay rule
-        z = evaluate(Z[i], U[i], h, d, u * h)[0] if U[i].shape[1] else np.repeat(Z[i][:, :1], len(u), 1)
+    def bodies(i: int, u: np.ndarray) -> np.ndarray:  # evaluate_u() clips u to the horizon: the stay rule
+        z = evaluate_u(Z[i], U[i], d, u)[0] if U[i].shape[1] else np.repeat(Z[i][:, :1], len(u), 1)
         return body_vertices(scenario.vehicle, z[0], z[1], z[2])
 
     thr = config.d_min - VIOLATION_TOL

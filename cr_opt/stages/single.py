@@ -1,7 +1,8 @@
 """Single-car stages: the Bezier guess (1), the strategy-guided OCP (2) and the OBCA OCP (4).
 
 Each ``build_*`` makes a :class:`~cr_opt.stages.nlp.Problem` from data with its initial guess set;
-solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; only the joint stage frees it.
+solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; only the joint stage frees it, and,
+with one step time per grid step, the retries of a car whose OBCA stage failed (``free_steps``).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from cr_opt.bezier import bezier_guess
-from cr_opt.collocation import states_at
+from cr_opt.collocation import element_lengths, states_at, step_element_lengths
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario
@@ -61,14 +62,22 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
 def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
                points: dict[int, list[float]], duals: StaticDuals | None, others: dict[int, np.ndarray] | None = None,
                pair_points: Points | None = None, pair_duals: PairDuals | None = None,
-               pair_soft: float = 0.0) -> Problem:
+               pair_soft: float = 0.0, step_times=None, free_steps: bool = False) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
     trajectory and the H-OBCA duals. With ``others`` (car id -> its fixed state matrix at the same step
     time) the car also keeps clear of those cars, at ``pair_points`` (keys (i, j, tag), one of i, j this
     car): the sequential stage, where each car drives around the ones solved before it; ``pair_soft`` > 0
-    makes those car-car bounds elastic with that penalty."""
+    makes those car-car bounds elastic with that penalty. ``step_times`` (one per grid step, or one for all;
+    default Ts_bar) fix how long each step lasts; with ``free_steps`` they are variables in Ts_bounds
+    (``{prefix}T``) that start there, the single-car form of one step time per grid step: a slow step
+    (reversing out of a slot) no longer forces its pace on the car's other steps."""
     nlp = NLP(f"obca_{guide.id}")
-    h = config.Ts_bar / config.elements_per_step
+    E = config.elements_per_step
+    T0 = np.full(guide.K, config.Ts_bar) if step_times is None else element_lengths(step_times, guide.K)
+    h = step_element_lengths(T0, guide.K, E) if step_times is not None else config.Ts_bar / E
+    if free_steps and guide.K:
+        T = nlp.var(f"{prefix(guide)}T", 1, guide.K, config.Ts_bounds[0], config.Ts_bounds[1], T0[None, :])
+        h = ca.reshape(ca.repmat(T / E, E, 1), 1, guide.K * E)
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
     d = config.d_min + config.clearance_margin
     add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points, d, duals,
