@@ -154,3 +154,36 @@ def test_an_isolated_solve_that_hears_signals_stops_at_the_limit_and_its_errors_
     monkeypatch.setattr(nlp_mod.Problem, "_run", broken)
     sol = prob.solve()
     assert sol.status.startswith("error: ") and "nlp_hess_l" in sol.status and not sol.success
+
+
+def test_an_isolated_answer_survives_a_stop_that_comes_while_it_is_written(monkeypatch):
+    """The deadline may pass just as IPOPT finishes: the parent forwards SIGTERM while the child writes its
+    answer. The answer still arrives whole (before: the child died mid-write and the parent raised an
+    UnpicklingError, which ended a whole benchmark); an answer that does arrive broken is an error status."""
+    import os
+    import pickle
+    import signal
+
+    from cr_opt.budget import Budget
+
+    real_dump = pickle.dump
+
+    def stopped_while_writing(obj, f, protocol=None):
+        os.kill(os.getpid(), signal.SIGTERM)  # what the parent does once its deadline passes
+        os.kill(os.getpid(), signal.SIGINT)
+        real_dump(obj, f, protocol=protocol)
+
+    plain = _rosenbrock_chain().build(OptConfig()).solve()
+    with nlp_mod.use_budget(Budget(60.0)):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    monkeypatch.setattr(nlp_mod.pickle, "dump", stopped_while_writing)
+    sol = prob.solve()
+    assert sol.success and sol.iterations == plain.iterations, sol.status
+
+    def truncated(obj, f, protocol=None):
+        f.write(pickle.dumps(obj, protocol=protocol)[:40])
+
+    monkeypatch.setattr(nlp_mod.pickle, "dump", truncated)
+    with nlp_mod.use_budget(Budget(60.0)):
+        sol = _rosenbrock_chain().build(OptConfig(isolate_above=0)).solve()
+    assert sol.status.startswith("error: ") and "incomplete" in sol.status and not sol.success

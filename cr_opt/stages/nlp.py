@@ -315,6 +315,10 @@ class Problem:
                         out = ("ok", self._run())
                 except (RuntimeError, SolverInterrupt) as e:
                     out = ("raised", (str(e), budget.interrupted))
+                # the answer is written whole: a stop the parent forwards now (its deadline passed while IPOPT
+                # finished) would otherwise kill the child mid-write, under the default SIGTERM action
+                for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGALRM):
+                    signal.signal(sig, signal.SIG_IGN)
                 with os.fdopen(wfd, "wb") as pipe:
                     pickle.dump(out, pipe, protocol=pickle.HIGHEST_PROTOCOL)
                 code = 0
@@ -346,7 +350,11 @@ class Problem:
             raise SolverKilled(f"no answer {KILL_GRACE:g} s after the stop: killed")
         if not any(chunks):
             raise SolverInterrupt("the solver process ended without a result")
-        kind, out = pickle.loads(b"".join(chunks))
+        try:
+            kind, out = pickle.loads(b"".join(chunks))
+        except (pickle.UnpicklingError, EOFError, ValueError, TypeError) as e:  # the child died mid-write
+            raise SolverInterrupt(f"the solver process's answer is incomplete ({e})") if budget.reason \
+                else RuntimeError(f"the solver process's answer is incomplete ({e})") from None
         if kind == "raised":
             message, signal_name = out
             if signal_name and not budget.interrupted:  # a signal only the child got stops the parent too
