@@ -70,7 +70,7 @@ class OptConfig:
     elements_per_step: int = 5
     Ts_bar: float = 3.0
     Ts_bounds: tuple[float, float] = (0.5, 10.0)
-    step_time: str = "shared"  # joint stage: "shared" (the paper's one Ts) or "per_step" (one per grid step)
+    step_time: str = "per_step"  # "per_step": one time per grid step, shared by the cars | "shared": the paper's Ts
     guided_retry: tuple[float, ...] = (1.5, 2.0)  # Ts_bar factors (within Ts_bounds) for a failed guided car
     shrink: float = 0.5
     d_min: float = 0.05

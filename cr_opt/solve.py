@@ -3,7 +3,8 @@
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar, longer steps where it fails), 3 H-OBCA
 duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops
 the solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car
-duals, 6 joint OCP with the shared free Ts (re-solved while the exact check finds violations; where it
+duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
+shared by the cars (re-solved while the exact check finds violations; where it
 fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars solved
 before it). A stage that fails is recorded and the next stage still starts from its iterate.
 
@@ -228,8 +229,9 @@ def _stages(run: _Run) -> bool:
     car_T = {i: np.full(guides[i].K, config.Ts_bar) for i in ids}
 
     def steps_of(i: int, sol: Solution, cfg: OptConfig) -> np.ndarray:
-        T = sol.values.get(f"c{i}T")
-        return np.asarray(T, float).ravel() if T is not None else np.full(guides[i].K, cfg.Ts_bar)
+        T = sol.values.get(f"c{i}T")  # IPOPT may leave a variable a hair outside its bounds: clip
+        return (np.clip(np.asarray(T, float).ravel(), *config.Ts_bounds) if T is not None
+                else np.full(guides[i].K, cfg.Ts_bar))
 
     def single_stage(name: str, build, retry=None, blame_first=None, refine=None) -> tuple[dict, dict, dict, bool]:
         """Every car's solve, retried with longer steps (``retry``: Ts_bar factors, or car -> factors)
@@ -240,9 +242,7 @@ def _stages(run: _Run) -> bool:
 
         def attempt(i: int, cfg: OptConfig, **extra) -> Solution:
             sol = _clear(build(i, cfg).solve(), config)
-            if f"c{i}T" in sol.values:  # the car's own step times (free in the per-step OBCA stage)
-                extra = {**extra, "step_times": _clock_json(steps_of(i, sol, cfg))}
-            record(name, sol, i, Ts=cfg.Ts_bar, **extra)
+            record(name, sol, i, Ts=cfg.Ts_bar, **extra, **clock_extra(i, sol, cfg))
             return refine(i, sol, cfg) if refine is not None and sol.success else sol
 
         for i in ids:
@@ -267,6 +267,10 @@ def _stages(run: _Run) -> bool:
             progressive[name][i] = resample(i, Z[i], U[i], car_elements(guides[i], config, car_T[i]), config,
                                             output_dt(config, car_T[i]) if car_T[i].size else None)
         return Z, U, sols, ok
+
+    def clock_extra(i: int, sol: Solution, cfg: OptConfig) -> dict:
+        """The car's own step times for its stage record, where they were free (per-step OBCA)."""
+        return {"step_times": _clock_json(steps_of(i, sol, cfg))} if f"c{i}T" in sol.values else {}
 
     def stage_clock():
         """One clock for every car: the longest step time of any car (shared), or per grid step the longest
@@ -375,14 +379,14 @@ def _stages(run: _Run) -> bool:
             # the points stay for the car's retries, which start from start_path: their duals there too
             # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
             static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
-            free = {"step_times": T, "free_steps": True} if per_step else {}
+            free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
-            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1)
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, **clock_extra(i, sol, cfg))
             if not sol.success:  # it started inside the obstacle it met: start over from the start path
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
                     f"path, with the added points")
                 sol = _clear(obca_problem(i, cfg).solve(), config)
-                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, restart=True)
+                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, restart=True, **clock_extra(i, sol, cfg))
             if not sol.success:
                 return sol
         return sol
@@ -528,7 +532,8 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
     before it, wherever its trajectory comes within pair_margin of theirs (updates Z, U, and ``sols`` with
     the successful solves). True when every car ended collision-free with the cars before it."""
     scenario, config, guides = run.scenario, run.config, run.guides
-    cfg = replace(config, Ts_bar=float(np.max(Ts)), max_iter=min(config.max_iter, SEQ_MAX_ITER))
+    cfg = replace(config, Ts_bar=float(np.clip(np.max(Ts), *config.Ts_bounds)),
+                  max_iter=min(config.max_iter, SEQ_MAX_ITER))
     dt = output_dt(config, Ts)
     run.progressive["seq"] = {}
     done: list[int] = []

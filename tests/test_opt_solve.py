@@ -15,7 +15,7 @@ from cr_opt.polytopes import body_vertices
 from cr_opt.solve import solve
 from cr_opt.strategies import load_strategies
 
-CFG = dict(degree=3, elements_per_step=2)
+CFG = dict(degree=3, elements_per_step=2, step_time="shared")  # the paper's one Ts; per-step below
 
 
 def _clearance_static(scenario, tr, stride=1):
@@ -183,7 +183,7 @@ def test_two_cars_pruned_pairs_with_the_exact_check_match_all_pairs():
 def test_a_step_too_long_for_ts_bar_is_retried_with_a_longer_step():
     # backing diagonally out of the slot cannot be driven in Ts_bar = 3 s under the shrunk squares
     s = load_strategies(DATA / "opt_1v_diagonal.json")
-    r = solve(s, OptConfig())
+    r = solve(s, OptConfig(step_time="shared"))
     guided = [rec for rec in r.stages if rec.name == "guided"]
     assert not guided[0].success and guided[0].extra["Ts"] == 3.0
     assert guided[1].success and guided[1].extra["Ts"] == 4.5 and guided[1].extra["retry"]
@@ -440,7 +440,7 @@ def test_per_step_times_keep_the_cars_synchronised_and_verify():
     # hold at the step ends, the inputs are held per (unequal) element, and the independent check passes
     s = load_strategies(DATA / "opt_2v_conflict.json")
     shared = solve(s, OptConfig(**CFG))
-    r = solve(s, OptConfig(step_time="per_step", **CFG))
+    r = solve(s, OptConfig(**{**CFG, "step_time": "per_step"}))
     assert shared.solved and r.solved and r.verified, r.verification["problems"]
     K = max(s.horizon(i) for i in s.states)
     T = np.asarray(r.step_times)

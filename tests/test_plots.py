@@ -80,3 +80,20 @@ def test_figures_from_a_loaded_file(data, tmp_path):
     assert d.shrink == 0.3 and set(d.states) == {0, 1} and set(d.progressive) == {"guided"}
     with Image.open(plot_progressive(d, 1, tmp_path / "p.png")) as im:
         assert im.format == "PNG"
+
+
+def test_figures_with_one_step_time_per_grid_step(tmp_path):
+    sc = lane_scenario([EAST, PARK])
+    trajs = {0: straight_drive(0, (3.75, 3.75, 0.0), 17.5), 1: parked(1, (28.75, 6.25, 0.0), T=3.0)}
+    res = make_result(sc, trajs, Ts=4.0, progressive={"guided": trajs})
+    res.step_times = [4.0, 1.0, 1.0, 2.0, 1.0, 1.75]  # 10.75 s, car 0's horizon
+    f = write_trajectories(tmp_path / "t.json", res, config={"Ts_bar": 1.25})
+    d = plot_data(load_trajectories(f))
+    assert d.step_times == res.step_times and d.clock == res.step_times
+    ts = snapshot_times(d, 4)  # on the ends of the (unequal) grid steps
+    ends = [0.0, 4.0, 5.0, 6.0, 8.0, 9.0, 10.75]
+    assert all(any(abs(t - e) < 1e-9 for e in ends) for t in ts) and ts[-1] == pytest.approx(10.75)
+    for fn, name in ((lambda p: plot_progressive(d, 0, p), "prog.png"), (lambda p: plot_snapshots(d, p), "snap.png"),
+                     (lambda p: plot_profiles(d, p), "prof.png")):
+        with Image.open(fn(tmp_path / name)) as im:
+            assert im.format == "PNG" and len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 50

@@ -3,7 +3,7 @@ degree: 5                 # Radau collocation degree
 elements_per_step: 5      # finite elements per RL step
 Ts_bar: 3.0               # s, fixed RL-step duration of the single-car stages; joint-stage initial guess
 Ts_bounds: [0.5, 10.0]    # s, bounds on the shared Ts (or each step time) of the joint stage
-step_time: shared         # joint stage: shared (the paper: one Ts) | per_step (one time per grid step, shared by the cars)
+step_time: per_step       # per_step: one time per grid step, shared by the cars (free in the OBCA and joint stages) | shared: the paper's one Ts
 guided_retry: [1.5, 2.0]  # Ts_bar factors to retry a car whose guided stage fails ([] = never)
 shrink: 0.5               # m, inward shrink of the strategy-guided squares
 d_min: 0.05               # m, minimum clearance

@@ -110,7 +110,7 @@ def joint_steps(guides: dict[int, CarGuide]) -> int:
 
 def step_times_of(sol: Solution) -> np.ndarray:
     """The joint solution's step times: one per grid step (a shared Ts gives one)."""
-    return np.asarray(sol.values["Ts"], float).ravel()
+    return np.asarray(sol.values["Ts"], float).ravel()  # not clipped: the dynamics hold at these values
 
 
 def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConfig,
