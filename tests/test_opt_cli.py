@@ -326,7 +326,8 @@ def test_end_to_end_fixture_solves_and_verifies(name, figures, tmp_path, capsys)
     # the verifier catches faults planted in a real solution: a dynamics violation and a collision
     from cr_opt.verify import verify
 
-    period = tr.input_hold["period"]
+    period = tr.input_hold["period"] if tr.input_hold["period"] is not None else tr.input_hold["starts"]
+    assert tr.step_times and len(tr.step_times) == max(len(v["states"]) - 1 for v in tr.strategies["vehicles"])
     base = dict(tr.vehicles)
     car0 = base[0]
     faked = {**base, 0: dataclasses.replace(car0, a=car0.a + 0.2)}  # inputs that do not drive these states
