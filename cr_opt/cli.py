@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--Ts-bar", dest="Ts_bar", type=float, help="RL-step time of the single-car stages [s]")
     s.add_argument("--shrink", type=float, help="inward shrink of the strategy-guided squares [m]")
     s.add_argument("--step-time", dest="step_time", choices=("shared", "per_step"),
-                   help="joint stage: one shared Ts (the paper) or one time per grid step, shared by the cars")
+                   help="per_step (default): one time per grid step, shared by the cars; shared: the paper's one Ts")
     s.add_argument("--on-arrival", dest="on_arrival", choices=("stay", "leave"),
                    help="override every car's arrival mark (default: the scenario's)")
     s.add_argument("--car", default="first", help="car(s) for the progressive-steps figure: an id, "
@@ -392,6 +392,10 @@ def _load(path: str):
         raise UsageError(str(e)) from None
 
 
+def _hold_text(hold) -> str:
+    return "per sample" if hold is None else "per finite element" if isinstance(hold, list) else f"per {hold:.4f} s"
+
+
 def cmd_verify(args: argparse.Namespace) -> int:
     from cr_opt.trajectories import write_trajectories
     from cr_opt.verify import summary_lines
@@ -422,7 +426,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
     else:
         print(f"{args.trajectories}: {tr.scenario.name}, status {tr.status}, Ts "
               f"{'n/a' if tr.Ts is None else f'{tr.Ts:.4f} s'}, dt {tr.dt} s, inputs held "
-              f"{'per sample' if hold is None else 'per finite element' if isinstance(hold, list) else f'per {hold:.4f} s'}")
+              f"{_hold_text(hold)}")
         steps = {int(v["id"]): len(v["states"]) - 1 for v in (tr.strategies or {}).get("vehicles", [])
                  if isinstance(v, dict) and isinstance(v.get("states"), list) and "id" in v}
         for line in car_table(tr.scenario, tr.vehicles, steps, rep):

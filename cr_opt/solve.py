@@ -41,8 +41,8 @@ from cr_opt.stages.joint import (
     build_joint,
     build_pair_dual,
     dense_check,
-    pair_selection,
     joint_steps,
+    pair_selection,
     step_times_of,
     tight_points,
 )

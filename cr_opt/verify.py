@@ -12,8 +12,9 @@ grids starting at t = 0) and ``d_min``. The checks:
 * **bounds** - v, delta, a, omega and the rear-axle box, within ``bound_tol`` (1e-6).
 * **dynamics** - the inputs (a, omega) are held per sample (zero-order hold by default; ``hold_period``
   holds them on intervals of that length from t = 0 instead, or on intervals from the given start times
-  (elements of unequal length), which is exact for the NLP's inputs, constant per finite element; ``hold="foh"`` interpolates them linearly), v and delta are their exact integrals,
-  and the kinematic bicycle
+  (elements of unequal length), which is exact for the NLP's inputs, constant per finite element;
+  ``hold="foh"`` interpolates them linearly), v and delta are their exact integrals, and the kinematic
+  bicycle
   ``x' = v cos psi, y' = v sin psi, psi' = v tan(delta) / wheelbase`` is integrated by
   ``scipy.integrate.solve_ivp`` from the first sample. The largest distance between the integrated and the
   given rear-axle positions is the drift; it must stay under ``drift_tol`` (0.1 m).

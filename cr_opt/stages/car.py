@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from cr_opt.collocation import dynamics_residuals, point_times, horizon, quadrature, step_element_lengths
+from cr_opt.collocation import dynamics_residuals, horizon, point_times, quadrature, step_element_lengths
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.model import NX, bicycle
