@@ -674,16 +674,13 @@ def retimed(Z: np.ndarray, U: np.ndarray, r) -> tuple[np.ndarray, np.ndarray]:
     one ratio per element: each element is retimed by its own, and the speed at a boundary between
     elements of different ratios takes the earlier one's (a warm start, not a solution, there)."""
     Z, U = Z.copy(), U.copy()
+    N = U.shape[1]
     r = np.asarray(r, float)
-    if r.ndim:
-        N = U.shape[1]
-        d = (Z.shape[1] - 1) // max(N, 1)
-        col = np.concatenate([[0], np.repeat(np.arange(N), d)]) if N else np.zeros(1, int)
-        Z[3] *= r[col] if N else 1.0
-        U[0] *= r * r
-        U[1] *= r
-        return Z, U
-    Z[3] *= r
+    if r.ndim and N:  # the ratio of each column's element (column 0 belongs to element 0)
+        d = (Z.shape[1] - 1) // N
+        Z[3] *= r[np.concatenate([[0], np.repeat(np.arange(N), d)])]
+    elif not r.ndim:
+        Z[3] *= r
     U[0] *= r * r
     U[1] *= r
     return Z, U
