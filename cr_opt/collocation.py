@@ -75,11 +75,15 @@ def element_lengths(h, n_elements: int) -> np.ndarray:
     return h[:n_elements]
 
 
-def step_element_lengths(step_times, n_steps: int, elements_per_step: int) -> np.ndarray:
+def step_element_lengths(step_times, n_steps: int, elements_per_step: int):
     """Element lengths of a car with ``n_steps`` grid steps: step k's time split over its elements
-    (``step_times``: one time for every step, or one per step, at least n_steps of them)."""
+    (``step_times``: one time for every step, or one per step, at least n_steps of them). A (1, K) symbol
+    row (free step times) gives a (1, n_steps E) symbol row."""
+    E = elements_per_step
+    if isinstance(step_times, (ca.SX, ca.MX)):
+        return ca.reshape(ca.repmat(step_times[:, :n_steps] / E, E, 1), 1, n_steps * E)
     T = element_lengths(step_times, n_steps) if n_steps else np.zeros(0)
-    return np.repeat(T / elements_per_step, elements_per_step)
+    return np.repeat(T / E, E)
 
 
 def u_to_t(u, h, n_elements: int) -> np.ndarray:

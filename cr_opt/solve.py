@@ -644,7 +644,7 @@ def finish(result: OptResult, config: OptConfig) -> OptResult:
     result.input_period = float(Ts) / E if held and not result.step_times else None
     result.input_starts = None
     if held and result.step_times:  # elements of unequal length: their start times, the same for every car
-        h = np.repeat(np.asarray(result.step_times, float) / E, E)
+        h = step_element_lengths(result.step_times, len(result.step_times), E)
         result.input_starts = [float(x) for x in u_to_t(np.arange(len(h)), h, len(h))]
     shortest = None if Ts is None else float(min(result.step_times or [Ts]))  # 20 samples in the shortest step
     result.verification = verification(result.scenario, result.trajectories, config.d_min, shortest,

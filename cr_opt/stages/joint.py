@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from cr_opt.collocation import column_u, evaluate_u, states_at
+from cr_opt.collocation import column_u, evaluate_u, states_at, step_element_lengths
 from cr_opt.config import OptConfig
 from cr_opt.geometry import body_polygons as body_vertices
 from cr_opt.geometry import polygon_distance
@@ -129,7 +129,7 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     Zsym = {}
     for i, g in guides.items():
         # element j of step k lasts T_k / E: one per element when the step times are per step
-        h = Ts / E if K == 1 or not g.K else ca.reshape(ca.repmat(Ts[:, :g.K] / E, E, 1), 1, g.K * E)
+        h = Ts / E if K == 1 or not g.K else step_element_lengths(Ts, g.K, E)
         car = add_car(nlp, scenario, g, config, h, f"c{i}")
         Zsym[i] = car.Z
         add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,

@@ -1,8 +1,8 @@
 """Single-car stages: the Bezier guess (1), the strategy-guided OCP (2) and the OBCA OCP (4).
 
 Each ``build_*`` makes a :class:`~cr_opt.stages.nlp.Problem` from data with its initial guess set;
-solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; only the joint stage frees it, and,
-with one step time per grid step, the retries of a car whose OBCA stage failed (``free_steps``).
+solving is ``problem.solve()``. The RL step lasts the fixed Ts_bar here; the joint stage frees it, and with
+one step time per grid step (``step_time: per_step``) so does the OBCA stage, per step (``free_steps``).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
     h = step_element_lengths(T0, guide.K, E) if step_times is not None else config.Ts_bar / E
     if free_steps and guide.K:
         T = nlp.var(f"{prefix(guide)}T", 1, guide.K, config.Ts_bounds[0], config.Ts_bounds[1], T0[None, :])
-        h = ca.reshape(ca.repmat(T / E, E, 1), 1, guide.K * E)
+        h = step_element_lengths(T, guide.K, E)
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
     d = config.d_min + config.clearance_margin
     add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points, d, duals,
