@@ -7,6 +7,7 @@ hand the mapping to :meth:`OptConfig.from_dict`.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -15,6 +16,14 @@ FINALS = ("paper", "authors")
 STEP_TIMES = ("shared", "per_step")
 LINEAR_SOLVERS = ("mumps", "spral")  # what the casadi wheel ships; HSL is absent (and probing it can crash)
 MU_STRATEGIES = ("adaptive", "monotone")
+
+
+_EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+def _yaml_number(v: Any) -> Any:
+    """A number written like 1e-2, which YAML 1.1 (PyYAML) reads as a string, as the float it means."""
+    return float(v) if isinstance(v, str) and _EXPONENT.fullmatch(v.strip()) else v
 
 
 class OptConfigError(ValueError):
@@ -98,6 +107,10 @@ class OptConfig:
     # obstacle even alone at the slowest step time is named and the solve stops (None: no check)
     joint_retry: bool = True  # a failed joint stage is tried again from the sequential stage's trajectories
     sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
+    # per_step only: a horizon longer than joint_window + joint_overlap grid steps is solved jointly a window
+    # at a time, keeping joint_window steps of each (cr_opt.stages.windows; None: always the whole horizon)
+    joint_window: int | None = 8
+    joint_overlap: int = 3  # grid steps solved past each window's kept ones, to warm-start the next
     active_set_rounds: int = 5
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
     # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
@@ -148,6 +161,9 @@ class OptConfig:
         pos_int("active_set_rounds", 0)
         pos_int("obca_refine_rounds", 0)
         pos_int("dense_check_points")
+        if self.joint_window is not None:
+            pos_int("joint_window")
+        pos_int("joint_overlap", 0)
         pos_int("refine_points")
         pos_int("print_level", 0)
         if self.isolate_above is not None:
@@ -214,7 +230,9 @@ class OptConfig:
         for k in data:
             if k not in known:
                 raise OptConfigError(str(k), f"unknown option; known options are {sorted(known)}")
-        kw = dict(data)
+        kw = {k: _yaml_number(v) for k, v in data.items()}
+        if isinstance(kw.get("ipopt"), dict):
+            kw["ipopt"] = {k: _yaml_number(v) for k, v in kw["ipopt"].items()}
         for k in ("Ts_bounds", "guided_retry"):
             if isinstance(kw.get(k), list):
                 kw[k] = tuple(kw[k])

@@ -4,7 +4,7 @@ motion directions, start state and final region."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -55,6 +55,7 @@ class CarGuide:
     goal_psi: float  # goal heading, unwrapped consistently with the nominal headings
     on_arrival: str
     arrived: bool = True  # the strategy ends at the goal (else no final region, only rest)
+    ends: bool = True  # the guide's last state ends the strategy: final condition and rest (a piece may not)
 
 
 def car_guide(scenario: Scenario, states: list[Pose2], vid: int, config: OptConfig) -> CarGuide:
@@ -87,3 +88,16 @@ def car_guide(scenario: Scenario, states: list[Pose2], vid: int, config: OptConf
         goal_front=cell_square(scenario, car.goal.front, sh),
         goal_psi=float(goal_psi), on_arrival=car.on_arrival, arrived=states[-1] == car.goal,
     )
+
+
+def guide_piece(guide: CarGuide, k0: int, k1: int, z0: np.ndarray | None = None) -> CarGuide:
+    """The piece of ``guide`` from state k0 to state min(k1, K) (none left: the car stands at its last
+    state, K = 0). It ends the strategy only where it reaches state K; ``z0`` (a full state) is where the
+    piece starts, if known."""
+    k0 = min(k0, guide.K)
+    k1 = max(k0, min(k1, guide.K))
+    ends = k1 == guide.K
+    return replace(guide, K=k1 - k0, back=guide.back[k0:k1 + 1], front=guide.front[k0:k1 + 1],
+                   nominal=guide.nominal[k0:k1 + 1], directions=guide.directions[k0:k1],
+                   z0=guide.z0 if z0 is None else np.asarray(z0, float).copy(),
+                   arrived=guide.arrived and ends, ends=ends)

@@ -4,9 +4,10 @@
 duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops
 the solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car
 duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
-shared by the cars (re-solved while the exact check finds violations; where it
-fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars solved
-before it). A stage that fails is recorded and the next stage still starts from its iterate.
+shared by the cars (re-solved while the exact check finds violations; a horizon longer than
+``joint_window + joint_overlap`` grid steps is solved a window of steps at a time, ``cr_opt.stages.windows``;
+where it fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars
+solved before it). A stage that fails is recorded and the next stage still starts from its iterate.
 
 The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean
 (or, where the joint stage failed, when the sequential stage's trajectories are clean: the result then
@@ -61,6 +62,7 @@ from cr_opt.stages.obca import (
 )
 from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
 from cr_opt.stages.steps import check_steps, stitch
+from cr_opt.stages.windows import put_columns, window_columns, window_guides, window_plan, window_points
 from cr_opt.strategies import Strategies
 
 Progress = Callable[[str], None]
@@ -454,12 +456,70 @@ def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static
     return clean
 
 
-def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, static_duals: dict,
+def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_duals: dict,
                  sols: dict) -> tuple[bool, str]:
-    """Stages 5 and 6 from (Zc, Uc) at Ts0: the car-car duals, then the joint OCP with the exact check and
+    """Stages 5 and 6 from (Zc, Uc) at Ts0 (see _joint_rounds): over the whole horizon, or with per-step
+    times over a long one, window by window (``OptConfig.joint_window``, ``cr_opt.stages.windows``).
+    Returns (converged with a clean exact check, the last joint status)."""
+    config, guides, ids = run.config, run.guides, run.ids
+    window = config.joint_window if config.step_time == "per_step" else None
+    plan = window_plan(joint_steps(guides), window, config.joint_overlap)
+
+    def best(Z: dict, U: dict, Ts) -> None:  # even with violations left, a converged joint solve beats the rest
+        dt = output_dt(config, Ts)
+        run.progressive["joint"] = {i: resample(i, Z[i], U[i], car_elements(guides[i], config, Ts), config, dt)
+                                    for i in ids}
+        run.best = ("joint", run.progressive["joint"], Ts)
+
+    if len(plan) == 1:
+        return _joint_rounds(run, guides, Zc, Uc, Ts0, static_pts, static_duals, sols, on_converged=best)[:2]
+    return _windowed_joint(run, plan, Zc, Uc, Ts0, static_pts, best)
+
+
+def _windowed_joint(run: _Run, plan: list, Zc: dict, Uc: dict, Ts0, static_pts: dict,
+                    best: Callable) -> tuple[bool, str]:
+    """The joint stage window by window (``plan``: ``window_plan``'s), each from the state the one before
+    committed; then the exact check of the whole horizon."""
+    config, guides, ids, say = run.config, run.guides, run.ids, run.say
+    d, E = config.degree, config.elements_per_step
+    Z = {i: Zc[i].copy() for i in ids}  # the whole horizon: each window writes its solution here
+    U = {i: Uc[i].copy() for i in ids}
+    T = np.asarray(Ts0, float).ravel().copy()
+    status = "not run"
+    for w, (k0, k1, kc) in enumerate(plan):
+        starts = {i: Z[i][:, min(k0, guides[i].K) * E * d].copy() for i in ids}
+        wg = window_guides(guides, k0, k1, starts)
+        say(f"stage joint: window {w + 1}/{len(plan)}, grid steps {k0}-{k1} (keeps {k0}-{kc}), cars "
+            f"{sorted(wg)}")
+        e0 = k0 * E
+        Zw, Uw, pts, duals = {}, {}, {}, {}
+        for i, g in wg.items():
+            Zw[i], Uw[i] = window_columns(Z[i], U[i], e0, e0 + g.K * E, d)
+            pts[i] = window_points(static_pts[i], e0, e0 + g.K * E) if g.K else {}
+            duals[i] = _static_ws(run, Zw[i], pts[i], i)
+        K = joint_steps(wg)
+        ok, status, out = _joint_rounds(run, wg, Zw, Uw, T[k0:k0 + K], pts, duals, {}, window=[k0, k1])
+        if not ok:
+            return False, status
+        Zs, Us, Tw = out
+        for i in wg:
+            put_columns(Z[i], U[i], e0, Zs[i], Us[i], d)
+        T[k0:k0 + K] = Tw
+    best(Z, U, T)
+    chk = dense_check(run.scenario, guides, Z, U, T, config, {}, {i: {} for i in ids})
+    say(f"stage joint: {len(plan)} windows joined; exact check {'clean' if chk.clean else 'not clean'} "
+        f"(clearance {chk.min_pair:.3f} m to cars, {chk.min_static:.3f} m to obstacles)")
+    return chk.clean, status if chk.clean else "violations left"
+
+
+def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_duals: dict,
+                  sols: dict, on_converged: Callable | None = None, **extra):
+    """The car-car duals, then the joint OCP of ``guides`` from (Zc, Uc) at Ts0 with the exact check and
     re-solve (later rounds add blocks and start from the last round's primal-dual solution). Returns
-    (converged with a clean exact check, the last joint status)."""
-    scenario, config, guides, ids, say = run.scenario, run.config, run.guides, run.ids, run.say
+    (converged with a clean exact check, the last joint status, the last converged (Z, U, Ts) or None);
+    ``on_converged(Z, U, Ts)`` is called on every converged round; ``extra`` goes into the records."""
+    scenario, config, say = run.scenario, run.config, run.say
+    ids = sorted(guides)
     run.check("joint_dual")
     pair_pts = pair_selection(scenario, guides, Zc, config)
     if config.tight_margin > 0:
@@ -471,35 +531,33 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
     pair_duals = _pair_ws(run, Zc, pair_pts)
     init = JointInit(Zc, Uc, static_duals, pair_duals, Ts0)
     warm = None
-    status = "not run"
+    status, out = "not run", None
     for rnd in range(config.active_set_rounds + 1):
         run.check("joint")
         # round 0 may start from each car's single-car multipliers (its OBCA solve)
-        mult = [sols[i] for i in ids] if rnd == 0 and config.joint_multipliers else None
+        mult = [sols[i] for i in ids if i in sols] if rnd == 0 and config.joint_multipliers else None
         prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm, mult)
         sol = prob.solve()
         status = sol.status
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())
-        run.record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat)
+        run.record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat, **extra)
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
-            return False, status
+            return False, status, out
         Ts = step_times_of(sol)  # one, or one per grid step
-        dt = output_dt(config, Ts)
-        run.progressive["joint"] = {i: resample(i, Z[i], U[i], car_elements(guides[i], config, Ts), config, dt)
-                                    for i in ids}
-        # even with violations left, a converged joint solve beats the earlier stages
-        run.best = ("joint", run.progressive["joint"], Ts)
+        out = (Z, U, Ts)
+        if on_converged is not None:
+            on_converged(Z, U, Ts)
         chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
         run.records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
                                      min_clearance_static=_finite(chk.min_static))
         if not config.active_set or chk.clean:
-            return True, status  # clean, or the check is off
+            return True, status, out  # clean, or the check is off
         if rnd == config.active_set_rounds:
             say("stage joint: violations left after the last round (active_set_rounds)")
-            return False, "violations left"
+            return False, "violations left", out
         say(f"stage joint: exact check adds {sum(map(len, chk.new_pairs.values()))} car-car and "
             f"{sum(len(c) for p in chk.new_static.values() for c in p.values())} static points")
         sd: dict[int, StaticDuals | None] = {}
@@ -514,7 +572,7 @@ def _joint_stage(run: _Run, Zc: dict, Uc: dict, Ts0: float, static_pts: dict, st
             pd = _join(pd, _pair_ws(run, Z, chk.new_pairs))
         init = JointInit(Z, U, sd, pd, Ts)
         warm = sol
-    return False, status
+    return False, status, out
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add

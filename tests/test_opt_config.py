@@ -52,3 +52,11 @@ def test_bad_options_name_the_field(data, field):
     with pytest.raises(OptConfigError) as e:
         OptConfig.from_dict(data)
     assert e.value.field == field and field in str(e.value)
+
+
+def test_numbers_with_an_exponent_are_numbers():
+    # YAML 1.1 (PyYAML) reads 1e-2 as a string; IPOPT then failed with "type mismatch" in the first solve
+    import yaml
+
+    c = OptConfig.from_dict(yaml.safe_load("d_min: 5e-2\nipopt: {mu_init: 1e-2, print_timing_statistics: 'no'}"))
+    assert c.d_min == 0.05 and c.ipopt == {"mu_init": 0.01, "print_timing_statistics": "no"}

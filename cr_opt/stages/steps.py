@@ -26,7 +26,7 @@ import numpy as np
 
 from cr_opt.collocation import states_at
 from cr_opt.config import OptConfig
-from cr_opt.guide import CarGuide
+from cr_opt.guide import CarGuide, guide_piece
 from cr_opt.scenario import Pose2, Scenario
 from cr_opt.stages.car import add_car
 from cr_opt.stages.nlp import NLP, Problem, Solution
@@ -53,10 +53,7 @@ class StepVerdict:
 
 def step_guide(guide: CarGuide, k: int) -> CarGuide:
     """The piece of ``guide`` from state k to state k + 1."""
-    last = k + 1 == guide.K
-    return replace(guide, K=1, back=guide.back[k:k + 2], front=guide.front[k:k + 2],
-                   nominal=guide.nominal[k:k + 2], directions=guide.directions[k:k + 1],
-                   arrived=guide.arrived and last)
+    return guide_piece(guide, k, k + 1)
 
 
 def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, obstacles: bool,
@@ -67,7 +64,7 @@ def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, o
     sub = step_guide(guide, k)
     nlp = NLP(f"step_{guide.id}_{k + 1}")
     h = cfg.Ts_bar / cfg.elements_per_step
-    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0, final=k + 1 == guide.K)
+    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0)
     if Z0 is None:
         Z0 = bezier_states(scenario, sub, cfg)
     if obstacles and scenario.obstacles:
