@@ -62,6 +62,9 @@ class PlotData:
     failed: dict[tuple[str, int | None], str] = field(default_factory=dict)  # (stage, car) -> IPOPT status
     source_stage: str | None = None  # the stage the final trajectories come from
     step_times: list[float] | None = None  # one duration per grid step (else every step lasts Ts)
+    # (stage, car) -> the clock of that car's last solve in a single-car stage: its step times where they
+    # were free (per-step OBCA), else its Ts_bar
+    stage_clocks: dict[tuple[str, int], float | list[float]] = field(default_factory=dict)
 
     def end_time(self) -> float:
         return max((tr.end_time for tr in self.trajectories.values()), default=0.0)
@@ -127,10 +130,15 @@ def plot_data(obj: Any, config: dict[str, Any] | None = None) -> PlotData:
     stages = [st.to_dict() if hasattr(st, "to_dict") else st for st in (obj.stages or [])]
     failed = {(st["name"], st.get("vehicle")): st["status"] for st in stages if not st.get("success", True)}
     src = source_stage(obj) if isinstance(obj, OptResult) else (getattr(obj, "extra", {}) or {}).get("source_stage")
+    clocks = {}
+    for st in stages:  # in solve order: the last record of a (stage, car) is the solve its trajectory has
+        clock = st.get("step_times", st.get("Ts"))
+        if st.get("vehicle") is not None and clock is not None:
+            clocks[(st["name"], int(st["vehicle"]))] = clock
     return PlotData(scenario=obj.scenario, trajectories=dict(trajs), Ts=obj.Ts, status=obj.status, states=states,
                     progressive=dict(obj.progressive or {}), Ts_bar=float(cfg.get("Ts_bar", 3.0)),
                     shrink=float(cfg.get("shrink", 0.5)), failed=failed, source_stage=src,
-                    step_times=getattr(obj, "step_times", None))
+                    step_times=getattr(obj, "step_times", None), stage_clocks=clocks)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -334,11 +342,11 @@ def plot_progressive(data: PlotData, vid: int, path: str | Path) -> Path:
     sc = data.scenario
     states = data.states.get(vid, [])
     final = data.trajectories.get(vid)
-    panels: list[tuple[str, CarTrajectory | None, float | None]] = []
+    panels: list[tuple[str, CarTrajectory | None, Any]] = []
     for key, title in PROGRESSIVE_STAGES:
         bad = data.failed.get((key, vid))
         panels.append((title + (f"\n(not converged: {bad})" if bad else ""),
-                       data.progressive.get(key, {}).get(vid), data.Ts_bar))
+                       data.progressive.get(key, {}).get(vid), data.stage_clocks.get((key, vid), data.Ts_bar)))
     final_ts = data.clock or data.Ts_bar
     src = f" (stage {data.source_stage})" if data.source_stage not in (None, "joint") else ""
     panels.append(("Poses along the trajectory" + src, final, final_ts))

@@ -178,6 +178,11 @@ def main() -> int:
         kept += name != "parking_4v"
         for vname, cfg in variants:
             rows[vname].append(solve_one(name, planned, cfg, out, vname))
+    if not any(r["lot"] != "parking_4v" for vrows in rows.values() for r in vrows):
+        where = f"no strategies file <lot>.json in {plans} matched" if plans else "no lot got a plan"
+        print(f"bench_suite: error: nothing to report: {where} (fix: check --seed/--lots against the files)",
+              file=sys.stderr)
+        return 2
     ok_all = True
     report = []
     for vname, vrows in rows.items():

@@ -97,3 +97,21 @@ def test_figures_with_one_step_time_per_grid_step(tmp_path):
                      (lambda p: plot_profiles(d, p), "prof.png")):
         with Image.open(fn(tmp_path / name)) as im:
             assert im.format == "PNG" and len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 50
+
+
+def test_single_car_panels_mark_the_steps_of_that_cars_own_solve(tmp_path):
+    # per-step OBCA frees each car's step times: its panel marks the ends of those steps, not k Ts_bar; the
+    # last record of a (stage, car) is the solve whose trajectory the panel shows
+    sc = lane_scenario([EAST, PARK])
+    trajs = {0: straight_drive(0, (3.75, 3.75, 0.0), 17.5), 1: parked(1, (28.75, 6.25, 0.0), T=3.0)}
+    own = [4.0, 1.0, 1.0, 2.0, 1.0, 1.75]
+    res = make_result(sc, trajs, Ts=4.0, progressive={"guided": trajs, "obca": trajs},
+                      stages=[StageRecord("guided", "Solve_Succeeded", vehicle=0, extra={"Ts": 1.25}),
+                              StageRecord("obca", "Infeasible_Problem_Detected", vehicle=0, success=False,
+                                          extra={"Ts": 1.25, "step_times": [3.0] * 6}),
+                              StageRecord("obca", "Solve_Succeeded", vehicle=0, extra={"Ts": 1.25, "step_times": own})])
+    d = plot_data(load_trajectories(write_trajectories(tmp_path / "t.json", res, config={"Ts_bar": 1.25})))
+    assert d.stage_clocks[("guided", 0)] == 1.25 and d.stage_clocks[("obca", 0)] == own
+    assert ("obca", 1) not in d.stage_clocks
+    with Image.open(plot_progressive(d, 0, tmp_path / "prog.png")) as im:
+        assert im.format == "PNG"
