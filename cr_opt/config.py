@@ -108,8 +108,10 @@ class OptConfig:
     joint_retry: bool = True  # a failed joint stage is tried again from the sequential stage's trajectories
     sequential: bool = False  # before the joint stage, each car in turn keeps clear of the cars solved before it
     # per_step only: a horizon longer than joint_window + joint_overlap grid steps is solved jointly a window
-    # at a time, keeping joint_window steps of each (cr_opt.stages.windows; None: always the whole horizon)
-    joint_window: int | None = 8
+    # at a time, keeping joint_window steps of each (cr_opt.stages.windows; None: always the whole horizon).
+    # Off by default: 8 + 3 solved 3 of 4 hard tuning lots (whole horizon 2) but 8 of 11 long fresh ones
+    # (whole horizon 9), at a median time ratio of 1.02 (README, "The joint stage in windows")
+    joint_window: int | None = None
     joint_overlap: int = 3  # grid steps solved past each window's kept ones, to warm-start the next
     active_set_rounds: int = 5
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds

@@ -4,8 +4,9 @@
 duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops
 the solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car
 duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
-shared by the cars (re-solved while the exact check finds violations; a horizon longer than
-``joint_window + joint_overlap`` grid steps is solved a window of steps at a time, ``cr_opt.stages.windows``;
+shared by the cars (re-solved while the exact check finds violations; with ``joint_window`` set, a
+horizon longer than ``joint_window + joint_overlap`` grid steps is solved a window of steps at a time,
+``cr_opt.stages.windows``;
 where it fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars
 solved before it). A stage that fails is recorded and the next stage still starts from its iterate.
 

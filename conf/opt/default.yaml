@@ -31,7 +31,7 @@ soft_obca: 0.0            # > 0: elastic distance bounds in the single-car OBCA 
 soft_joint: 0.0           # > 0: elastic distance bounds in the joint stage, with this penalty
 joint_retry: true         # a failed joint stage is tried again from the sequential stage's trajectories
 sequential: false         # before the joint stage, each car in turn keeps clear of the cars solved before it
-joint_window: 8           # per_step: a horizon over joint_window + joint_overlap steps is solved a window at a time, keeping this many steps of each; null = whole horizon
+joint_window: null        # per_step: a horizon over joint_window + joint_overlap steps is solved a window at a time, keeping this many steps of each (e.g. 8); null = whole horizon
 joint_overlap: 3          # grid steps solved past each window's kept ones, to warm-start the next
 obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
 obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the obstacles near its strategy too; null = off
