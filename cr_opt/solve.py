@@ -6,9 +6,9 @@ the solve, named, and otherwise its retries start from those steps' solutions, s
 duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
 shared by the cars (re-solved while the exact check finds violations; with ``joint_window`` set, a
 horizon longer than ``joint_window + joint_overlap`` grid steps is solved a window of steps at a time,
-``cr_opt.stages.windows``;
-where it fails, tried again from the sequential stage, in which each car in turn keeps clear of the cars
-solved before it). A stage that fails is recorded and the next stage still starts from its iterate.
+``cr_opt.stages.windows``). Where the joint stage fails it is tried again from the sequential stage, in
+which each car in turn keeps clear of the cars solved before it. A stage that fails is recorded and the
+next stage still starts from its iterate.
 
 The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean
 (or, where the joint stage failed, when the sequential stage's trajectories are clean: the result then

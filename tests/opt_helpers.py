@@ -42,3 +42,18 @@ def brute_distance(P: np.ndarray, Q: np.ndarray, n: int = 400) -> float:
         return np.array(pts)
     a, b = boundary(P), boundary(Q)
     return float(np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)).min())
+
+
+def assert_on_the_strategy(strategies, result, tol: float = 1e-3) -> np.ndarray:
+    """Every car's trajectory ends with its last step, and its rear axle is in the back cell of each grid
+    step's state at the end of that step (per-step times: ``result.step_times``); returns the step ends."""
+    T = np.asarray(result.step_times, float)
+    ends = np.concatenate([[0.0], np.cumsum(T)])
+    L = strategies.scenario.cell_size
+    for i, tr in result.trajectories.items():
+        assert abs(tr.t[-1] - ends[strategies.horizon(i)]) < 1e-6, i
+        for k, st in enumerate(strategies.states[i]):
+            x, y = np.interp(ends[k], tr.t, tr.x), np.interp(ends[k], tr.t, tr.y)
+            assert st.back[0] * L - tol <= x <= (st.back[0] + 1) * L + tol, (i, k)
+            assert st.back[1] * L - tol <= y <= (st.back[1] + 1) * L + tol, (i, k)
+    return ends

@@ -6,7 +6,7 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
-from opt_helpers import DATA, exact_distance
+from opt_helpers import DATA, assert_on_the_strategy, exact_distance
 from scipy.integrate import solve_ivp
 
 from cr_opt.config import OptConfig
@@ -447,15 +447,8 @@ def test_per_step_times_keep_the_cars_synchronised_and_verify():
     assert len(T) == K and np.all((T >= 0.5 - 1e-6) & (T <= 10 + 1e-6)) and r.Ts == pytest.approx(T.max())
     assert T.max() - T.min() > 0.1  # the steps did not all take the same time
     assert sum(T) < shared.Ts * K  # freeing the steps can only shorten the makespan, which the cost prices
-    ends = np.concatenate([[0.0], np.cumsum(T)])
+    assert_on_the_strategy(s, r)  # the rear axle in the back cell of step k at its end
     sc = s.scenario
-    L = sc.cell_size
-    for i, tr in r.trajectories.items():
-        assert tr.t[-1] == pytest.approx(ends[s.horizon(i)])
-        for k, st in enumerate(s.states[i]):  # the rear axle in the back cell of step k at its end
-            x, y = np.interp(ends[k], tr.t, tr.x), np.interp(ends[k], tr.t, tr.y)
-            assert st.back[0] * L - 1e-3 <= x <= (st.back[0] + 1) * L + 1e-3, (i, k)
-            assert st.back[1] * L - 1e-3 <= y <= (st.back[1] + 1) * L + 1e-3, (i, k)
     h = np.repeat(T / CFG["elements_per_step"], CFG["elements_per_step"])
     assert r.input_period is None and r.input_starts == pytest.approx(list(np.cumsum(h) - h))
     assert _clearance_pair(sc, r.trajectories[0], r.trajectories[1]) >= OptConfig().d_min - 1e-3

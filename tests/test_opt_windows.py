@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from opt_helpers import DATA
+from opt_helpers import DATA, assert_on_the_strategy
 
 from cr_opt.config import OptConfig, OptConfigError
 from cr_opt.guide import car_guide, guide_piece
@@ -96,14 +96,8 @@ def test_a_windowed_joint_stage_keeps_the_strategy_and_verifies(strategies):
     assert any("4 windows joined; exact check clean" in x for x in lines)
     T = np.asarray(r.step_times)
     assert len(T) == 12 and np.all((T >= 0.5 - 1e-6) & (T <= 10 + 1e-6))
-    ends = np.concatenate([[0.0], np.cumsum(T)])
-    L = s.scenario.cell_size
+    ends = assert_on_the_strategy(s, r)  # the rear axle in the back cell of step k at its end
     for i, tr in r.trajectories.items():
-        assert tr.t[-1] == pytest.approx(ends[s.horizon(i)])
-        for k, st in enumerate(s.states[i]):  # the rear axle in the back cell of step k at its end
-            x, y = np.interp(ends[k], tr.t, tr.x), np.interp(ends[k], tr.t, tr.y)
-            assert st.back[0] * L - 1e-3 <= x <= (st.back[0] + 1) * L + 1e-3, (i, k)
-            assert st.back[1] * L - 1e-3 <= y <= (st.back[1] + 1) * L + 1e-3, (i, k)
         # no jump at a window seam: the states are continuous across the kept boundaries
         for k in (3, 6, 9):
             if k < s.horizon(i):

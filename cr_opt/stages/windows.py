@@ -56,10 +56,10 @@ def window_guides(guides: dict[int, CarGuide], k0: int, k1: int,
 def window_points(points: Points, e0: int, e1: int) -> Points:
     """The block points of elements e0..e1 in the window's element coordinates (u - e0). A later window's
     start (u = e0) is a fixed state that the window before checked, so it gets no block."""
+    lo = -1e-9 if e0 == 0 else 1e-9  # window coordinates from which a point gets a block
     out: Points = {}
     for key, us in points.items():
-        lo_ok = (lambda u: u >= -1e-9) if e0 == 0 else (lambda u: u > 1e-9)
-        sel = [ukey(u - e0) for u in us if lo_ok(u - e0) and u <= e1 + 1e-9]
+        sel = [ukey(u - e0) for u in us if u - e0 >= lo and u <= e1 + 1e-9]
         if sel:
             out[key] = sel
     return out
