@@ -45,15 +45,15 @@ def _intersect(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, f
 
 
 def add_car(nlp: NLP, scenario: Scenario, guide: CarGuide, config: OptConfig, h, prefix: str,
-            fixed_start: bool = True, final: bool | None = None) -> CarVars:
+            fixed_start: bool = True) -> CarVars:
     """Collocated states and inputs of one car with its bounds, start, strategy-guided and final
     constraints, and its running cost added to ``nlp.f``. ``h`` is the element length (number or symbol), or
     one per element (symbols: the joint stage's step times, one per grid step).
 
     ``fixed_start`` False: the start is only held to the squares of ``guide``'s first state, moving (a piece
-    of a strategy); ``final`` False: no final condition (the piece ends moving in its last squares); None:
-    the guide's ``ends``."""
-    final = guide.ends if final is None else final
+    of a strategy). A guide that does not end its strategy (``guide.ends`` False, a piece of it) gets no final
+    condition: the piece ends moving in its last squares."""
+    final = guide.ends
     vp = scenario.vehicle
     d, E = config.degree, config.elements_per_step
     N = guide.K * E
