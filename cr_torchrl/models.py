@@ -9,8 +9,9 @@ Two shapes are configured (``model=small``, the default, and ``model=nature``; f
 ``cr_torchrl/config.py``, ModelConfig):
 
 * ``small``: the fixed cell decoder (one-hot object class per grid cell), a 1 x 1 convolution per cell, a
-  3 x 3 / stride-2 convolution, then an MLP head. One gradient step on 256 car-samples took about 43 ms on
-  one CPU thread and 25 ms on two (2-core machine, 2026-12-17).
+  3 x 3 / stride-2 convolution, then an MLP head; the two convs run as one table lookup (``_folded``). Three
+  forward passes and one backward on 256 car-samples (a double-DQN update) took about 29 ms on one CPU
+  thread and 23 ms on two, against 93 ms and 45 ms as two convs (2-core machine, 2026-12-20).
 * ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
   strides, Linear 512), the paper's network.
 """
@@ -120,6 +121,18 @@ class SharedCNN(nn.Module):
         # update step than either on one CPU thread (scripts/bench_train.py; embedding's backward is slow)
         self.lookup = (self.decoder is not None and first.kernel_size == (1, 1) and first.stride == (1, 1)
                        and first.padding == (0, 0))
+        # with a second conv after it, both fold into one table lookup (see _folded): relu(1 x 1 conv) of a
+        # one-hot is a row of relu(W1^T + b1), so the second conv of it sums, over its kernel offsets, rows of
+        # that table times its kernel. The same function and parameters, 2x faster per update step on two
+        # CPU threads and 3x on one (batch 256, default model; 2026-12-20)
+        self.fold = self.lookup and len(self.features) > 3 and isinstance(self.features[2], nn.Conv2d)
+        if self.fold:
+            second = self.features[2]
+            kh, kw = second.kernel_size
+            # row offset of each kernel position in the folded table; one extra class per position: the
+            # zero padding outside the grid (its table row is zero, as the padded input of the conv is)
+            self.register_buffer("fold_offsets", torch.arange(kh * kw).view(1, 1, 1, kh, kw)
+                                 * (self.decoder.n_out + 1), persistent=False)
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         if self.decoder is not None:
@@ -152,6 +165,8 @@ class SharedCNN(nn.Module):
             cls = self.decoder.classes_of(x) if self.decoder is not None else None
         if cls is None:
             feat = self.features(x.float().div_(255.0))
+        elif self.fold:
+            feat = self._folded(cls)
         elif self.lookup:
             conv = self.features[0]
             b, hh, ww = cls.shape
@@ -166,6 +181,42 @@ class SharedCNN(nn.Module):
         if self.value is not None:
             q = self.value(h) + q - q.mean(-1, keepdim=True)
         return q.reshape(*lead, q.shape[-1])
+
+
+    def _folded(self, cls: torch.Tensor) -> torch.Tensor:
+        """The first two conv layers (and their ReLUs) on cell classes ``[b, h, w]`` as one table lookup."""
+        first, second = self.features[0], self.features[2]
+        (kh, kw), (sh, sw), (ph, pw) = second.kernel_size, second.stride, second.padding
+        n = self.decoder.n_out
+        rows = torch.relu(first.weight[:, :, 0, 0].t() + first.bias)  # [classes, C1]: the first layer's outputs
+        rows = torch.cat([rows, rows.new_zeros(1, rows.shape[1])])  # the padding class
+        table = torch.einsum("omhw,cm->hwco", second.weight, rows).reshape(kh * kw * (n + 1), -1)
+        b = cls.shape[0]
+        padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n)
+        win = padded.unfold(1, kh, sh).unfold(2, kw, sw)  # [b, oh, ow, kh, kw]: the classes under the kernel
+        oh, ow = win.shape[1], win.shape[2]
+        y = _BagSum.apply(table, (win + self.fold_offsets).reshape(b * oh * ow, kh * kw))
+        y = torch.relu(y + second.bias).view(b, oh, ow, -1).permute(0, 3, 1, 2)
+        return self.features[4:](y)
+
+
+class _BagSum(torch.autograd.Function):
+    """``embedding_bag(idx, table, mode="sum")`` with a faster backward on CPU: one ``index_add_`` per bag
+    column (its own is a sort of every index, 2.5x slower here)."""
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(idx)
+        ctx.n_rows = table.shape[0]
+        return nn.functional.embedding_bag(idx, table, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (idx,) = ctx.saved_tensors
+        out = grad.new_zeros(ctx.n_rows, grad.shape[1])
+        for k in range(idx.shape[1]):
+            out.index_add_(0, idx[:, k], grad)
+        return out, None
 
 
 def build_qnet(model_cfg, obs_shape: Sequence[int], ppc: int | None = None) -> SharedCNN:

@@ -44,22 +44,32 @@ def test_shared_cnn_any_leading_dims_and_policy_file(tmp_path):
     assert isinstance(SharedCNN((3, 28, 28)), torch.nn.Module)
 
 
-def test_lookup_equals_the_one_hot_conv():
-    """With the decoder and a 1 x 1 first conv, the forward pass looks the conv's weights up by class: the
-    same function (and gradients) as the conv on the one-hot decoding."""
-    cfg = {"name": "small", "channels": [16, 32], "kernels": [1, 3], "strides": [1, 2], "paddings": [0, 1],
+@pytest.mark.parametrize("channels,kernels,strides,paddings,fold", [
+    ([16, 32], [1, 3], [1, 2], [0, 1], True),  # the default model: both convs folded into one table lookup
+    ([16, 32, 8], [1, 3, 3], [1, 2, 1], [0, 1, 1], True),  # a conv after the folded two
+    ([16, 8], [1, 2], [1, 1], [0, 0], True),  # even kernel, no padding
+    ([16], [1], [1], [0], False),  # one conv only: the one-hot matmul lookup
+])
+def test_lookup_equals_the_one_hot_conv(channels, kernels, strides, paddings, fold):
+    """With the decoder and a 1 x 1 first conv, the forward pass looks the conv's weights up by class (and,
+    with a second conv, the two convs' composed weights): the same function and gradients as the convs on
+    the one-hot decoding."""
+    cfg = {"name": "small", "channels": channels, "kernels": kernels, "strides": strides, "paddings": paddings,
            "hidden": [32], "dueling": False, "legal_actions": True, "decode_cells": True}
+    torch.manual_seed(0)
     net = build_qnet(cfg, (3, 28, 28), ppc=2)
-    assert net.lookup
+    assert net.lookup and net.fold == fold
     core, rend = build_core("parking_4v", EnvOptions(pixels_per_cell=2))
     obs = torch.from_numpy(rend.render(core.reset(3)))  # [3, 4, 3, 28, 28]
     fast = net(obs)
     slow = net.head(net.features(net._prep(obs.reshape(-1, 3, 28, 28))))
     slow = net.out(slow).reshape(3, 4, 7)
     assert torch.allclose(fast, slow, atol=1e-6)
-    g1 = torch.autograd.grad(fast.sum(), net.features[0].weight)[0]
-    g2 = torch.autograd.grad(slow.sum(), net.features[0].weight)[0]
-    assert torch.allclose(g1, g2, atol=1e-5)
+    params = [p for name, p in net.named_parameters()]
+    g_fast = torch.autograd.grad(fast.pow(2).sum(), params)
+    g_slow = torch.autograd.grad(slow.pow(2).sum(), params)
+    for (name, _), a, b in zip(net.named_parameters(), g_fast, g_slow):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4), name
 
 
 @pytest.mark.parametrize("kernels,strides,paddings", [([1, 3], [1, 2], [0, 1]), ([3, 3], [1, 2], [1, 1])])
