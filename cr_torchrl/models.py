@@ -182,7 +182,6 @@ class SharedCNN(nn.Module):
             q = self.value(h) + q - q.mean(-1, keepdim=True)
         return q.reshape(*lead, q.shape[-1])
 
-
     def _folded(self, cls: torch.Tensor) -> torch.Tensor:
         """The first two conv layers (and their ReLUs) on cell classes ``[b, h, w]`` as one table lookup."""
         first, second = self.features[0], self.features[2]
