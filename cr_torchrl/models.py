@@ -123,8 +123,7 @@ class SharedCNN(nn.Module):
                        and first.padding == (0, 0))
         # with a second conv after it, both fold into one table lookup (see _folded): relu(1 x 1 conv) of a
         # one-hot is a row of relu(W1^T + b1), so the second conv of it sums, over its kernel offsets, rows of
-        # that table times its kernel. The same function and parameters, 2x faster per update step on two
-        # CPU threads and 3x on one (batch 256, default model; 2026-12-20)
+        # that table times its kernel: the same function and parameters (timings in the module docstring)
         self.fold = self.lookup and len(self.features) > 3 and isinstance(self.features[2], nn.Conv2d)
         if self.fold:
             second = self.features[2]

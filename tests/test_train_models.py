@@ -65,7 +65,7 @@ def test_lookup_equals_the_one_hot_conv(channels, kernels, strides, paddings, fo
     slow = net.head(net.features(net._prep(obs.reshape(-1, 3, 28, 28))))
     slow = net.out(slow).reshape(3, 4, 7)
     assert torch.allclose(fast, slow, atol=1e-6)
-    params = [p for name, p in net.named_parameters()]
+    params = list(net.parameters())
     g_fast = torch.autograd.grad(fast.pow(2).sum(), params)
     g_slow = torch.autograd.grad(slow.pow(2).sum(), params)
     for (name, _), a, b in zip(net.named_parameters(), g_fast, g_slow):
