@@ -94,6 +94,9 @@ class OptConfig:
     mu_strategy: str = "adaptive"
     tol: float = 1e-2  # the authors' value; 4-car joint 132 it against 254 at 1e-3, same verification
     constr_viol_tol: float = 1e-4
+    # the joint stage's exact-check re-solves start from the last round's primal-dual point; there IPOPT's
+    # adaptive mu fell to 1e-10 at once and crept (60 steps of alpha ~1e-5): a floor on mu (None: IPOPT's)
+    warm_mu_min: float | None = 1e-6
     max_iter: int = 1000
     pair_margin: float | None = 1.5
     active_set: bool = True
@@ -175,6 +178,7 @@ class OptConfig:
         pos_num("shrink", allow_zero=True)
         pos_num("clearance_margin", allow_zero=True)
         pos_num("tight_margin", allow_zero=True)
+        pos_num("warm_mu_min", allow_none=True)
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_corridor", allow_zero=True, allow_none=True)

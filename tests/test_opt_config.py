@@ -47,6 +47,7 @@ def test_round_trip_and_overrides():
     ({"Ts_bounds": [3, 1]}, "Ts_bounds"),
     ({"active_set": "yes"}, "active_set"),
     ({"dt": 0}, "dt"),
+    ({"warm_mu_min": -1e-6}, "warm_mu_min"),
 ])
 def test_bad_options_name_the_field(data, field):
     with pytest.raises(OptConfigError) as e:

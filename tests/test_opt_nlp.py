@@ -59,6 +59,31 @@ def test_a_problem_without_objective_solves():
     np.testing.assert_allclose(sol.values["a"].ravel(), [np.sqrt(0.5)] * 2, atol=1e-6)
 
 
+def _ipopt_options(monkeypatch, config: OptConfig, warm: bool) -> dict:
+    seen = {}
+    real = nlp_mod.ca.nlpsol
+
+    def spy(name, plugin, problem, opts):
+        seen.update(opts)
+        return real(name, plugin, problem, opts)
+
+    monkeypatch.setattr(nlp_mod.ca, "nlpsol", spy)
+    p = NLP("t")
+    a = p.var("a", 2, lb=-5.0, ub=5.0, init=1.0)
+    p.subject_to(a[0] ** 2 + a[1] ** 2, 1.0, 1.0)
+    p.minimize(a[0])
+    p.build(config, warm=warm)
+    return seen
+
+
+def test_only_warm_started_problems_get_the_mu_floor(monkeypatch):
+    assert "ipopt.mu_min" not in _ipopt_options(monkeypatch, OptConfig(), warm=False)
+    assert _ipopt_options(monkeypatch, OptConfig(), warm=True)["ipopt.mu_min"] == 1e-6
+    assert "ipopt.mu_min" not in _ipopt_options(monkeypatch, OptConfig(warm_mu_min=None), warm=True)
+    mine = OptConfig(ipopt={"mu_min": 1e-9})  # the user's own IPOPT option wins
+    assert _ipopt_options(monkeypatch, mine, warm=True)["ipopt.mu_min"] == 1e-9
+
+
 @pytest.mark.parametrize("fixture", ["opt_2v_conflict.json"])
 def test_block_derivatives_on_every_stage_of_a_two_car_solve(fixture, monkeypatch):
     seen: dict[str, tuple] = {}

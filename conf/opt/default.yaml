@@ -17,6 +17,7 @@ linear_solver: mumps      # mumps | spral
 mu_strategy: adaptive     # adaptive | monotone
 tol: 0.01                 # IPOPT tol (the authors'); constr_viol_tol stays tight for d_min
 constr_viol_tol: 0.0001
+warm_mu_min: 1.0e-6       # floor on IPOPT's mu in the joint stage's warm-started re-solves; null = IPOPT's
 max_iter: 1000
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve

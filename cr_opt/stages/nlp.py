@@ -140,6 +140,8 @@ class NLP:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
                          "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
                          "ipopt.mu_init": 1e-4})
+            if config.warm_mu_min is not None and "mu_min" not in config.ipopt:
+                opts["ipopt.mu_min"] = config.warm_mu_min
         if budget is not None and np.isfinite(budget.remaining()):
             opts["ipopt.max_wall_time"] = max(budget.remaining(), 1e-3)
         opts.update(_derivatives(x, self.f, self._g, g))
