@@ -1,12 +1,14 @@
 """The time budget of a solve, and its interruption by SIGINT / SIGTERM.
 
-A signal sets the budget's flag; inside a solver call the handler also raises, which CasADi turns into
+A signal sets the budget's flag; inside a solver call (:meth:`Budget.solver_call`: IPOPT, and the
+modelling of the stages around it, which writes no files) the handler also raises, which CasADi turns into
 an aborted IPOPT run (it checks Python's signals between iterations), so Ctrl-C stops a long joint solve at
 once instead of after it converges. Outside a solver call the flag is only read between stages: a handler
 never raises into code that is writing files. The deadline works the same way: :meth:`Budget.alarm` arms
 SIGALRM for it (main thread; elsewhere IPOPT's ``max_wall_time``, set when each problem is built, is the
 only limit), so a solve stops at its deadline within one IPOPT iteration, or, while a problem is being
-built, when the build returns.
+built, at the next Python step of the build (a large joint problem took 16 s to build, and a solve waited
+for it 13 s past its limit), or when CasADi's own part of it returns.
 """
 
 from __future__ import annotations
@@ -79,12 +81,15 @@ class Budget:
             raise SolverInterrupt("timeout")
 
     @contextmanager
-    def solver_call(self) -> Iterator[None]:
-        self._in_solver = True
+    def solver_call(self, raising: bool = True) -> Iterator[None]:
+        """Inside, a stop raises SolverInterrupt (``raising`` False: it only sets the flag, for code that must
+        finish what it does, such as waiting for a child's answer); nests."""
+        old = self._in_solver
+        self._in_solver = raising
         try:
             yield
         finally:
-            self._in_solver = False
+            self._in_solver = old
 
 
 @contextmanager

@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from cr_opt.budget import Budget
+from cr_opt.budget import Budget, SolverInterrupt
 from cr_opt.collocation import element_lengths, evaluate, horizon, step_element_lengths, u_to_t
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
@@ -147,9 +147,11 @@ class _Run:
             except (KeyError, ValueError) as e:
                 raise ValueError(f"strategies.vehicles[id={v.id}].states: {e}") from None
         self.ids = sorted(self.guides)
+        self.stage = "bezier"  # the stage under way (set by check)
 
     def check(self, stage: str) -> None:
-        """Stop here if the budget is spent."""
+        """Stop here if the budget is spent; ``stage`` is the one a later stop names."""
+        self.stage = stage
         reason = self.budget.reason
         if reason:
             raise _Stop(reason, stage)
@@ -195,9 +197,12 @@ def solve(strategies: Strategies, config: OptConfig | None = None, progress: Pro
     joint_ok = False
     with use_budget(budget), budget.alarm():
         try:
-            joint_ok = _stages(run)
+            with budget.solver_call():  # a stop raises in the modelling too (the stages write no files)
+                joint_ok = _stages(run)
         except _Stop as e:
             stopped = e
+        except SolverInterrupt:  # while a problem was being built
+            stopped = _Stop(budget.reason or "timeout", run.stage)
         except _Failed as e:
             failed = e
     if failed is not None:

@@ -127,22 +127,55 @@ def test_the_time_limit_stops_the_solve_with_its_best_so_far():
     assert any("stopped (timeout)" in m for m in seen)
 
 
-def test_an_interrupt_stops_a_running_ipopt_solve():
+def test_the_deadline_stops_a_problem_being_built(monkeypatch):
+    """A stop raises inside the modelling too: a joint problem took 16 s to build, and a solve waited for it
+    13 s past its limit. Here the joint build takes 30 s of Python steps and the deadline comes 1 s in."""
+    import signal
+    import time
+
+    import cr_opt.solve as solve_mod
+    from cr_opt.budget import Budget
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    real = solve_mod.build_joint
+    budget = Budget(600.0)
+
+    def slow_build(*a, **kw):
+        budget.deadline = time.monotonic() + 1.0  # the deadline moves to 1 s from now, and its alarm too
+        signal.setitimer(signal.ITIMER_REAL, 1.0)
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end:  # modelling: many short Python steps
+            sum(range(1000))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(solve_mod, "build_joint", slow_build)
+    t0 = time.monotonic()
+    r = solve(s, OptConfig(**CFG), budget=budget)
+    assert time.monotonic() - t0 < 25, "the build was waited out"
+    assert r.status == "timeout:joint", r.status
+    assert r.stage == "obca" and set(r.trajectories) == {0, 1} and r.verification is not None
+
+
+def test_an_interrupt_stops_a_running_ipopt_solve(monkeypatch):
     import os
     import signal
     import threading
 
     from cr_opt.budget import Budget, interrupt_on_signals
+    from cr_opt.stages.nlp import Problem
 
     s = load_strategies(DATA / "opt_2v_conflict.json")
     budget = Budget(None)
+    real = Problem._run
 
-    def progress(msg):  # a SIGTERM arrives while the joint stage is in IPOPT
-        if msg.startswith("stage joint_dual"):
+    def run(self):  # a SIGTERM arrives while the joint stage is in IPOPT
+        if self.name == "joint":
             threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGTERM)).start()
+        return real(self)
 
+    monkeypatch.setattr(Problem, "_run", run)
     with interrupt_on_signals(budget):
-        r = solve(s, OptConfig(), progress=progress, budget=budget)
+        r = solve(s, OptConfig(), budget=budget)
     assert r.status == "interrupted:joint", r.status
     joint = [rec for rec in r.stages if rec.name == "joint"]
     assert joint and joint[-1].status == "Stopped_By_Budget" and joint[-1].extra["solve_seconds"] < 5

@@ -376,7 +376,8 @@ class Problem:
             if budget is None:
                 out = self._run()
             elif self.isolated():
-                out = self._run_in_child(budget)
+                with budget.solver_call(raising=False):  # the parent forwards a stop and waits for the answer
+                    out = self._run_in_child(budget)
             else:
                 with budget.solver_call(), _filtered_stderr("KeyboardInterruptException"):
                     if budget.reason:  # a stop that came before the handler could raise
