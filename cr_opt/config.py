@@ -98,6 +98,10 @@ class OptConfig:
     # adaptive mu fell to 1e-10 at once and crept (60 steps of alpha ~1e-5): a floor on mu (None: IPOPT's)
     warm_mu_min: float | None = 1e-6
     max_iter: int = 1000
+    # MUMPS's workspace, in percent above its own estimate. IPOPT's default, 1000, allocates 11x the estimate at
+    # every factorisation: 17 % of a joint solve's time was the system time of zeroing it. IPOPT doubles the
+    # value and refactorises when MUMPS reports too little, so a small one is safe
+    mumps_mem_percent: int = 20
     pair_margin: float | None = 1.5
     active_set: bool = True
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
@@ -122,6 +126,9 @@ class OptConfig:
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
+    # static blocks sit at this many of each element's collocation points, spread evenly (None: all degree of
+    # them); the exact check adds blocks wherever the clearance between them falls short
+    static_columns: int | None = None
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
@@ -163,9 +170,12 @@ class OptConfig:
         pos_int("degree")
         pos_int("elements_per_step")
         pos_int("max_iter")
+        pos_int("mumps_mem_percent", 0)
         pos_int("active_set_rounds", 0)
         pos_int("obca_refine_rounds", 0)
         pos_int("dense_check_points")
+        if self.static_columns is not None:
+            pos_int("static_columns")
         if self.joint_window is not None:
             pos_int("joint_window")
         pos_int("joint_overlap", 0)
@@ -268,5 +278,6 @@ class OptConfig:
             # against 10 without it; scripts/bench_opt_solvers.py)
             "ipopt.mumps_scaling": 0,
             "ipopt.mumps_permuting_scaling": 0,
+            "ipopt.mumps_mem_percent": self.mumps_mem_percent,
             **{f"ipopt.{k}": v for k, v in self.ipopt.items()},
         }

@@ -316,13 +316,15 @@ def _stages(run: _Run) -> bool:
         if config.obstacle_corridor is None or config.obstacle_margin is None:
             return {}
         return corridor_selection(scenario, guides[i].nominal, (Z.shape[1] - 1) // config.degree, config.degree,
-                                  config.elements_per_step, config.obstacle_corridor, tag=tag)
+                                  config.elements_per_step, config.obstacle_corridor, tag=tag,
+                                  per_element=config.static_columns)
 
     static_pts: dict[int, Points] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
         run.check("hobca_dual")
-        static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin)
+        static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin,
+                                         per_element=config.static_columns)
         static_duals[i] = _static_ws(run, Zg[i], static_pts[i], i)
 
     # 4. OBCA, per car; its optimal duals warm-start the joint stage. A car that fails is retried with the
@@ -351,7 +353,8 @@ def _stages(run: _Run) -> bool:
             say(f"stage obca car {i}: retrying from its steps' own solutions, stitched, up to Ts = "
                 f"{config.Ts_bounds[1]:g} s")
             static_pts[i] = merge_points(static_selection(scenario, run.stitched[i], config.degree,
-                                                          config.obstacle_margin, tag=STITCH_TAG),
+                                                          config.obstacle_margin, tag=STITCH_TAG,
+                                                          per_element=config.static_columns),
                                          corridor(i, run.stitched[i], STITCH_TAG))
             static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
         else:
@@ -407,7 +410,8 @@ def _stages(run: _Run) -> bool:
     for i in ids:
         static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
-            more = static_selection(scenario, Zo[i], config.degree, config.obstacle_margin)
+            more = static_selection(scenario, Zo[i], config.degree, config.obstacle_margin,
+                                    per_element=config.static_columns)
             add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=1)
             if add:
                 static_pts[i] = {**static_pts[i], **add}
@@ -454,7 +458,8 @@ def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static
         if clean:
             run.best = ("seq", run.progressive["seq"], Ts0)
     for i in ids if config.obstacle_margin is not None else ():
-        more = static_selection(scenario, Z[i], config.degree, config.obstacle_margin)
+        more = static_selection(scenario, Z[i], config.degree, config.obstacle_margin,
+                                per_element=config.static_columns)
         add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
         if add:
             static_pts[i] = {**static_pts[i], **add}

@@ -19,6 +19,7 @@ tol: 0.01                 # IPOPT tol (the authors'); constr_viol_tol stays tigh
 constr_viol_tol: 0.0001
 warm_mu_min: 1.0e-6       # floor on IPOPT's mu in the joint stage's warm-started re-solves; null = IPOPT's
 max_iter: 1000
+mumps_mem_percent: 20     # MUMPS workspace above its estimate, %; IPOPT doubles it when short (its default 1000 cost 17 % of a joint solve)
 pair_margin: 1.5          # m, car-car blocks only where the warm start is closer; null = all pairs
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
@@ -37,6 +38,7 @@ joint_overlap: 3          # grid steps solved past each window's kept ones, to w
 obstacle_margin: 0.75     # m, static blocks only where the warm start is closer; null = all
 obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the obstacles near its strategy too; null = off
 refine_points: 16        # uniform block points per element the exact check finds violated
+static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from itertools import combinations
 
 import casadi as ca
 import numpy as np
@@ -144,11 +145,36 @@ def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int) -> np.n
         len(scenario.obstacles), len(us))
 
 
+@lru_cache(maxsize=32)
+def _column_subset(degree: int, per_element: int) -> tuple[float, ...]:
+    """The ``per_element`` collocation points of an element (element units, in (0, 1]) with the smallest
+    largest gap between consecutive ones, this element's to the next's included; ties keep the end 1.0."""
+    tau = [float(t) for t in column_u(1, degree)[1:]]
+    best = None
+    for sub in combinations(range(degree), per_element):
+        us = [tau[k] for k in sub]
+        gap = max([b - a for a, b in zip(us, us[1:], strict=False)] + [1.0 - us[-1] + us[0]])
+        key = (round(gap, 9), 0 if degree - 1 in sub else 1)
+        if best is None or key < best[0]:
+            best = (key, tuple(us))
+    return best[1]
+
+
+def block_columns(n_elements: int, degree: int, per_element: int | None = None) -> np.ndarray:
+    """Where static blocks may sit: u = 0 and, in each element, ``per_element`` of its collocation points
+    (None or >= degree: every column)."""
+    if per_element is None or per_element >= degree:
+        return column_u(n_elements, degree)
+    sub = np.asarray(_column_subset(degree, per_element))
+    return np.concatenate([[0.0], (np.arange(n_elements)[:, None] + sub[None, :]).ravel()])
+
+
 def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: float | None,
-                     tag: int = 0) -> Points:
-    """(obstacle, tag) -> the columns whose warm-start distance is within ``margin`` (None: every column)."""
+                     tag: int = 0, per_element: int | None = None) -> Points:
+    """(obstacle, tag) -> the block columns (``block_columns``) whose warm-start distance is within
+    ``margin`` (None: every one)."""
     N = (Z.shape[1] - 1) // degree
-    us = [ukey(u) for u in column_u(N, degree)]
+    us = [ukey(u) for u in block_columns(N, degree, per_element)]
     M = len(scenario.obstacles)
     if margin is None:
         return {(m, tag): list(us) for m in range(M)}
@@ -157,11 +183,11 @@ def static_selection(scenario: Scenario, Z: np.ndarray, degree: int, margin: flo
 
 
 def corridor_selection(scenario: Scenario, nominal: np.ndarray, N: int, degree: int, elements_per_step: int,
-                       margin: float, tag: int = 0) -> Points:
+                       margin: float, tag: int = 0, per_element: int | None = None) -> Points:
     """(obstacle, tag) -> the columns of each grid step whose obstacle lies within ``margin`` of the body at
     the step's nominal start or end pose (``nominal``: (K+1, 3) rear-axle poses): the obstacles the strategy
     takes the car near, wherever a warm start runs. A column on a step boundary belongs to both steps."""
-    us = [ukey(u) for u in column_u(N, degree)]
+    us = [ukey(u) for u in block_columns(N, degree, per_element)]
     K = len(nominal) - 1
     if K < 1 or not scenario.obstacles:
         return {}
