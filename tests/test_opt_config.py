@@ -48,11 +48,20 @@ def test_round_trip_and_overrides():
     ({"active_set": "yes"}, "active_set"),
     ({"dt": 0}, "dt"),
     ({"warm_mu_min": -1e-6}, "warm_mu_min"),
+    ({"mumps_mem_percent": -5}, "mumps_mem_percent"),
+    ({"mumps_mem_percent": 20.5}, "mumps_mem_percent"),
+    ({"static_columns": 0}, "static_columns"),
 ])
 def test_bad_options_name_the_field(data, field):
     with pytest.raises(OptConfigError) as e:
         OptConfig.from_dict(data)
     assert e.value.field == field and field in str(e.value)
+
+
+def test_the_mumps_workspace_reaches_ipopt_and_the_user_may_override_it():
+    assert OptConfig().ipopt_options()["ipopt.mumps_mem_percent"] == 20
+    assert OptConfig(mumps_mem_percent=1000).ipopt_options()["ipopt.mumps_mem_percent"] == 1000
+    assert OptConfig(ipopt={"mumps_mem_percent": 50}).ipopt_options()["ipopt.mumps_mem_percent"] == 50
 
 
 def test_numbers_with_an_exponent_are_numbers():

@@ -360,9 +360,9 @@ def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
     real = solve_mod.static_selection
     calls = []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0):
+    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
         calls.append(1)  # the first two calls select the blocks of the two cars' OBCA stages
-        return {} if len(calls) <= 2 else real(scenario, Z, degree, margin, tag)
+        return {} if len(calls) <= 2 else real(scenario, Z, degree, margin, tag, **kw)
 
     monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
     s = load_strategies(DATA / "opt_2v_conflict.json")
@@ -385,9 +385,9 @@ def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_st
     real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
     sel_calls, builds, failed = [], [], []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0):
+    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
         sel_calls.append(1)
-        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag)
+        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
 
     class Failing:
         def __init__(self, prob):
@@ -433,9 +433,9 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
     sel_calls, builds = [], []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0):
+    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
         sel_calls.append(1)
-        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag)
+        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
 
     class Failing:  # the first re-solve after an exact check: reported infeasible
         def __init__(self, prob):

@@ -85,6 +85,35 @@ def test_hobca_duals_bound_the_exact_distance(backout):
         assert np.all(best[far] >= exact[far] - 0.1)  # and nearly tight where separated
 
 
+@pytest.mark.parametrize("degree, per_element", [(5, 2), (5, 3), (3, 2), (5, 5), (5, None)])
+def test_static_block_columns_are_a_chained_subset_of_the_columns(degree, per_element):
+    from cr_opt.stages.obca import MAX_GAP, block_columns
+
+    N = 4
+    full = [ukey(u) for u in column_u(N, degree)]
+    us = [ukey(u) for u in block_columns(N, degree, per_element)]
+    k = degree if per_element is None else min(per_element, degree)
+    assert set(us) <= set(full) and us == sorted(us) and us[0] == 0.0
+    assert len(us) == 1 + N * k
+    for j in range(N):  # the same points in every element
+        assert len([u for u in us if j < u <= j + 1]) == k
+    assert max(np.diff(us[1:])) <= MAX_GAP  # consecutive points chain into intervals: no single points
+    assert intervals(us[1:])[2] == []
+
+
+def test_static_selection_on_fewer_columns_keeps_the_near_ones(backout):
+    s, g, sol = backout
+    Z = sol.values["c0Z"]
+    every = static_selection(s.scenario, Z, CFG.degree, 0.75)
+    some = static_selection(s.scenario, Z, CFG.degree, 0.75, per_element=2)
+    from cr_opt.stages.obca import block_columns
+
+    cols = {ukey(u) for u in block_columns((Z.shape[1] - 1) // CFG.degree, CFG.degree, 2)}
+    assert some and sum(map(len, some.values())) < sum(map(len, every.values()))
+    for key, us in every.items():  # exactly the near points that are block columns
+        assert some.get(key, []) == [u for u in us if u in cols]
+
+
 def _static_pieces(vals, us):
     """(point, lambda, mu) for every end of every interval and every single point of one block."""
     ia, ib, single = intervals(list(us))
