@@ -135,13 +135,7 @@ class NLP:
         budget = _BUDGET.get()
         x = ca.vertcat(*self._x)
         g = ca.vertcat(*self._g) if self._g else ca.SX(0, 1)
-        opts = config.ipopt_options()
-        if warm:
-            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
-                         "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-                         "ipopt.mu_init": 1e-4})
-            if config.warm_mu_min is not None and "mu_min" not in config.ipopt:
-                opts["ipopt.mu_min"] = config.warm_mu_min
+        opts = solver_options(config, warm)
         if budget is not None and np.isfinite(budget.remaining()):
             opts["ipopt.max_wall_time"] = max(budget.remaining(), 1e-3)
         opts.update(_derivatives(x, self.f, self._g, g))
@@ -156,6 +150,20 @@ class NLP:
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
         prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
+
+
+def solver_options(config: OptConfig, warm: bool = False) -> dict:
+    """The nlpsol options of a problem (without its derivative functions and deadline): the config's, and for a
+    primal-dual warm start IPOPT's warm_start_init_point with small bound pushes, a small initial mu and the
+    ``warm_mu_min`` floor (unless the user's own ``ipopt: {mu_min: ...}``)."""
+    opts = config.ipopt_options()
+    if warm:
+        opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+                     "ipopt.warm_start_slack_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                     "ipopt.mu_init": 1e-4})
+        if config.warm_mu_min is not None and "mu_min" not in config.ipopt:
+            opts["ipopt.mu_min"] = config.warm_mu_min
+    return opts
 
 
 def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Function]:
