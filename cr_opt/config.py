@@ -126,8 +126,9 @@ class OptConfig:
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
-    # static blocks sit at this many of each element's collocation points, spread evenly (None: all degree of
-    # them); the exact check adds blocks wherever the clearance between them falls short
+    # static blocks sit at this many of each element's collocation points, those with the smallest largest gap
+    # (None: all of them); the exact check adds blocks where the clearance between them falls short. Off: at 2
+    # of 5 a joint iteration cost a third less, but 2 of 7 tuning lots got slower and 1 ran out of time
     static_columns: int | None = None
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
