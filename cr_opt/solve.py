@@ -323,8 +323,7 @@ def _stages(run: _Run) -> bool:
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
         run.check("hobca_dual")
-        static_pts[i] = static_selection(scenario, Zg[i], config.degree, config.obstacle_margin,
-                                         per_element=config.static_columns)
+        static_pts[i] = _static_points(scenario, Zg[i], config)
         static_duals[i] = _static_ws(run, Zg[i], static_pts[i], i)
 
     # 4. OBCA, per car; its optimal duals warm-start the joint stage. A car that fails is retried with the
@@ -352,9 +351,7 @@ def _stages(run: _Run) -> bool:
         if i in run.stitched:  # the retries start there: the obstacles near it, and every dual fitted to it
             say(f"stage obca car {i}: retrying from its steps' own solutions, stitched, up to Ts = "
                 f"{config.Ts_bounds[1]:g} s")
-            static_pts[i] = merge_points(static_selection(scenario, run.stitched[i], config.degree,
-                                                          config.obstacle_margin, tag=STITCH_TAG,
-                                                          per_element=config.static_columns),
+            static_pts[i] = merge_points(_static_points(scenario, run.stitched[i], config, STITCH_TAG),
                                          corridor(i, run.stitched[i], STITCH_TAG))
             static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
         else:
@@ -410,8 +407,7 @@ def _stages(run: _Run) -> bool:
     for i in ids:
         static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
-            more = static_selection(scenario, Zo[i], config.degree, config.obstacle_margin,
-                                    per_element=config.static_columns)
+            more = _static_points(scenario, Zo[i], config)
             add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=1)
             if add:
                 static_pts[i] = {**static_pts[i], **add}
@@ -458,8 +454,7 @@ def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static
         if clean:
             run.best = ("seq", run.progressive["seq"], Ts0)
     for i in ids if config.obstacle_margin is not None else ():
-        more = static_selection(scenario, Z[i], config.degree, config.obstacle_margin,
-                                per_element=config.static_columns)
+        more = _static_points(scenario, Z[i], config)
         add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=SEQ_TAG)
         if add:
             static_pts[i] = {**static_pts[i], **add}
@@ -780,6 +775,12 @@ def _join(a, b):
 
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+def _static_points(scenario, Z: np.ndarray, config: OptConfig, tag: int = 0) -> Points:
+    """The static blocks a warm start Z needs: obstacles within ``obstacle_margin``, at ``static_columns``."""
+    return static_selection(scenario, Z, config.degree, config.obstacle_margin, tag=tag,
+                            per_element=config.static_columns)
 
 
 def _static_ws(run: _Run, Z, points, i) -> StaticDuals | None:
