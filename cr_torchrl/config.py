@@ -188,6 +188,10 @@ class TrainSectionConfig:
     # machine's speed, so a capped run is reproducible only up to where the cap cut it
     max_minutes: float | None = None
     policy_file: str = "policy.pt"
+    # rank successful evaluations by the makespan of their strategies after retiming (cr_torchrl/planner/
+    # retime.py: the same paths, loops and detours cut, every car as early as the rules allow), which is
+    # what cr-rollout writes; the stop at the lower bound uses it too. false: the policy's own makespan
+    retime: bool = True
 
 
 @dataclass

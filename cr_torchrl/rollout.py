@@ -34,6 +34,7 @@ from cr_torchrl.checkpoint import (
     read_torch_file,
 )
 from cr_torchrl.envs.options import EnvOptions
+from cr_torchrl.planner.retime import RETIME_SECONDS, retime
 
 GROUP = "agents"
 
@@ -232,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--png", default=None, help="PNG strip (default: next to the output, .png)")
     ap.add_argument("--seed", type=int, default=0, help="torch seed (the greedy rollout is deterministic)")
     ap.add_argument("--max-steps", type=int, default=None, help="step limit (default: the policy's eval limit)")
+    ap.add_argument("--no-retime", action="store_true", help="write the policy's own schedule (default: retime "
+                    "it: the same paths with their loops and detours cut, each car as early as the rules allow)")
+    ap.add_argument("--retime-seconds", type=float, default=RETIME_SECONDS,
+                    help=f"time budget of the retiming search (default {RETIME_SECONDS:g})")
     args = ap.parse_args(argv)
 
     from cr_opt.strategies import write_strategies
@@ -256,10 +261,15 @@ def main(argv: list[str] | None = None) -> int:
         return _error(f"{path}: cannot drive scenario {scenario.name} with this policy ({type(e).__name__}: "
                       f"{str(e).splitlines()[0] if str(e) else ''})")
     source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": args.seed, "commit": git_commit(),
-              "train_seed": meta.get("seed"), "makespan": res.makespan, "steps": res.steps,
+              "train_seed": meta.get("seed"), "makespan": res.makespan, "policy_makespan": res.makespan,
+              "steps": res.steps,
               "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps"),
               "rules": options_rules(options)}
     strategies = to_strategies(res, source)
+    retimed = None
+    if res.complete and not args.no_retime:
+        retimed = retime(strategies, options.grid_rules(), time_budget_s=args.retime_seconds)
+        strategies = retimed.strategies
     out = write_strategies(args.output, strategies)
     png = Path(args.png) if args.png else Path(out).with_suffix(".png")
     try:
@@ -270,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     if res.complete:
         print(f"cr-rollout: {scenario.name}: all {scenario.n_vehicles} cars arrived in {res.makespan} steps, "
               f"{res.collisions} collisions -> {out} ({png})")
+        if retimed is not None:
+            print(f"cr-rollout: retimed: {retimed.summary()}")
         return 0
     why = "the policy loops" if res.looped else f"step limit {options.max_steps} reached"
     print(f"cr-rollout: {scenario.name}: INCOMPLETE: {n_arr}/{scenario.n_vehicles} cars arrived ({why}), "

@@ -284,11 +284,18 @@ def eval_env_rules(env) -> dict[str, Any]:
 
 
 def eval_rank(ev: dict[str, Any]) -> tuple:
-    """Order of evaluations: a success beats any failure; among successes the shorter makespan, then fewer
-    collisions; among failures more cars home, then fewer collisions, then the arrived cars' makespan."""
+    """Order of evaluations: a success beats any failure; among successes the shorter makespan after
+    retiming (where it was retimed), then the shorter makespan of the policy, then fewer collisions; among
+    failures more cars home, then fewer collisions, then the arrived cars' makespan."""
     if ev["success"]:
-        return (1, -ev["makespan"], -ev["collisions"])
+        return (1, -strategy_makespan(ev), -ev["makespan"], -ev["collisions"])
     return (0, ev["arrived"], -ev["collisions"], -(ev["makespan_arrived"] or 0))
+
+
+def strategy_makespan(ev: dict[str, Any]) -> int:
+    """The makespan of the strategies a successful evaluation gives: retimed where it was retimed."""
+    m = ev.get("makespan_retimed")
+    return int(ev["makespan"] if m is None else m)
 
 
 def makespan_lower_bound(scenario, options) -> int | None:
@@ -486,6 +493,19 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             S.elapsed_s = before
 
     strip_cache: dict[str, Any] = {}
+    retime_cache: dict[str, Any] = {}
+    eval_rules = getattr(eval_env, "base_env", eval_env).core.rules
+
+    def retimed_makespan(res) -> int | None:
+        """The makespan of a successful rollout after retiming (what cr-rollout writes); cached per rollout."""
+        if not (cfg.train.retime and res.success):
+            return None
+        from cr_torchrl.planner.retime import retime
+
+        key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
+        if retime_cache.get("key") != key:
+            retime_cache.update(key=key, value=retime(to_strategies(res, {"kind": "dqn"}), eval_rules).makespan)
+        return retime_cache["value"]
 
     def log_strip(res) -> None:
         """The Fig. 7 strip (``cr-figures steps``) of the rollout; redrawn only when the rollout changed."""
@@ -502,6 +522,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
         ev = {"frames": S.frames, "agent_steps": S.agent_steps, "success": res.success, "complete": res.complete,
               "arrived": sum(res.arrived.values()), "collisions": res.collisions, "makespan": res.makespan,
               "makespan_arrived": res.makespan_arrived, "steps": res.steps,
+              "makespan_retimed": retimed_makespan(res),
               "reward": float(np.mean(list(res.rewards.values()))), "wall": wall()}
         S.history.append(ev)
         if ev["success"] and S.first_solve is None:
@@ -518,8 +539,11 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             log("eval/makespan_arrived", res.makespan_arrived)
         if res.complete:
             log("eval/makespan", res.makespan)
+        if ev["makespan_retimed"] is not None:
+            log("eval/makespan_retimed", ev["makespan_retimed"])
         if S.best["success"]:
             log("eval/best_makespan", S.best["makespan"])
+            log("eval/best_makespan_retimed", strategy_makespan(S.best))
         if logger is not None and cfg.logger.eval_image:
             log_strip(res)
         return ev
@@ -562,7 +586,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             return None
         if stop_mode == "first_solve":
             return "solved"
-        if lower_bound is not None and S.best["makespan"] <= lower_bound:
+        if lower_bound is not None and strategy_makespan(S.best) <= lower_bound:
             return "lower bound reached"
         if S.frames >= S.first_solve["frames"] * (1.0 + float(cfg.train.patience)):
             return "patience"
@@ -636,7 +660,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                 best = S.best or {}
                 info = {"eps": float(explore.eps.float().mean()), "loss": last_loss, "q": last_q, "upd": S.updates,
                         "succ": float(np.mean([e["success"] for e in recent_eps])) if recent_eps else float("nan"),
-                        "best": (f"T={best['makespan']}" if best.get("success") else
+                        "best": (f"T={best['makespan']}" + (f"->{best['makespan_retimed']}" if
+                                 best.get("makespan_retimed") is not None else "") if best.get("success") else
                                  f"{best.get('arrived', 0)}/{n_cars}")}
                 progress.update(S.frames, total_frames, info)
 
@@ -675,6 +700,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                   "stopped": stopped_reason, "signal": signals.name, "stop": stop_mode,
                   "solved": bool(best["success"]), "lower_bound": lower_bound,
                   "best_makespan": best["makespan"] if best["success"] else None,
+                  "best_makespan_retimed": strategy_makespan(best) if best["success"] else None,
                   "first_solve": S.first_solve, "best": best, "final": final,
                   "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
                   "wall_s": wall_s, "run_dir": str(run_dir), "seed": seed, "preset": cfg.preset,
@@ -698,7 +724,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
     else:
         first = f"first solve at frame {S.first_solve['frames']} (makespan {S.first_solve['makespan']}), " \
             if S.first_solve else ""
-        bm = (f"best makespan {best['makespan']} (lower bound {lower_bound})" if best["success"] else
+        rt = f"retimed {strategy_makespan(best)}, " if best.get("makespan_retimed") is not None else ""
+        bm = (f"best makespan {best['makespan']} ({rt}lower bound {lower_bound})" if best["success"] else
               f"best {best['arrived']}/{n_cars} arrived")
         print(f"[cr-train] {scenario.name}: stopped: {stopped_reason}; {first}{bm}; frames {S.frames}, agent-steps "
               f"{S.agent_steps}, {wall_s:.1f} s; run dir {run_dir}", flush=True)

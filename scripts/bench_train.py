@@ -136,7 +136,8 @@ def run_one(scenario: str, seed: int, out: Path, timeout: float, extra: list[str
         from cr_opt.strategies import load_strategies
 
         st = load_strategies(strat)  # validates
-        row.update(makespan=st.makespan, complete=st.complete, collisions=st.collisions, strategies=str(strat),
+        row.update(makespan=st.makespan, policy_makespan=st.source.get("policy_makespan", st.makespan),
+                   complete=st.complete, collisions=st.collisions, strategies=str(strat),
                    replay=replay_label(replay_check(strat, row["rules"]), st.complete, st.collisions))
     return row
 
@@ -151,8 +152,8 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
     lines = [f"bench_train: default preset (train.stop=best), torch threads per config; {os.cpu_count()} CPUs "
              f"(load {os.getloadavg()[0]:.1f} at the end; shared machine, wall-clock is noisy)",
              "| scenario | seed | solved | first solve: frames | makespan | s | best makespan | at frames | "
-             "stopped | frames | agent-steps | wall-clock s | rollout | optimum | replay |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "stopped | frames | agent-steps | wall-clock s | rollout: policy | rollout: retimed | optimum | replay |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         opt, status = optima.get(r["scenario"], (None, ""))
         lines.append(f"| {r['scenario']} | {r['seed']} | {'yes' if r['solved'] else 'NO'} | "
@@ -160,13 +161,14 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
                      f"{fmt(r.get('first_s'), '.0f')} | {fmt(r.get('best_makespan'))} | "
                      f"{fmt(r.get('best_frames'), ',')} | {r.get('stopped', r['exit'])} | "
                      f"{fmt(r.get('frames'), ',')} | "
-                     f"{fmt(r.get('agent_steps'), ',')} | {r['wall_s']:.0f} | {fmt(r.get('makespan'))} | "
-                     f"{fmt(opt)} ({status}) | {r.get('replay', '-')} |")
+                     f"{fmt(r.get('agent_steps'), ',')} | {r['wall_s']:.0f} | {fmt(r.get('policy_makespan'))} | "
+                     f"{fmt(r.get('makespan'))} | {fmt(opt)} ({status}) | {r.get('replay', '-')} |")
     for sc in dict.fromkeys(r["scenario"] for r in rows):
         rs = [r for r in rows if r["scenario"] == sc]
         lines.append(f"\n{sc}: {sum(r['solved'] for r in rs)}/{len(rs)} solved; mean best makespan "
                      f"{fmt(_mean(rs, 'best_makespan'), '.2f')} (at the first solve: "
-                     f"{fmt(_mean(rs, 'first_makespan'), '.2f')}); longest wall-clock "
+                     f"{fmt(_mean(rs, 'first_makespan'), '.2f')}); mean makespan of the strategies cr-rollout "
+                     f"writes (retimed) {fmt(_mean(rs, 'makespan'), '.2f')}; longest wall-clock "
                      f"{max(r['wall_s'] for r in rs):.0f} s; {sum(r['wall_s'] <= 360 for r in rs)}/{len(rs)} "
                      f"within 6 min (target: mean best makespan <= 8, each seed within 6 min)")
     return "\n".join(lines)
@@ -344,20 +346,26 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
     its whole training run within 15 min, the mean rollout/optimum makespan ratio <= 1.25, every rollout
     optimised and verified."""
     lines = [header,
-             "| lot | cars | solved | first solve s (frames) | train wall-clock s | agent-steps | rollout makespan | "
-             "optimum (same rules) | ratio | cr-opt status | verified | cr-opt s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    ratios = []
+             "| lot | cars | solved | first solve s (frames) | train wall-clock s | agent-steps | rollout makespan: "
+             "policy | retimed | optimum (same rules) | ratio (retimed) | ratio (policy) | cr-opt status | verified | "
+             "cr-opt s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    ratios, policy_ratios = [], []
     for r in rows:
         ratio = r["makespan"] / r["optimum"] if r.get("complete") and r.get("optimum") else None
+        pm = r.get("policy_makespan", r.get("makespan"))
+        p_ratio = pm / r["optimum"] if ratio is not None and pm is not None else None
         if ratio is not None:
             ratios.append(ratio)
+            policy_ratios.append(p_ratio)
         first = (f"{r['first_s']:.0f} ({r['first_frames']:,})" if r.get("first_s") is not None
                  and r.get("first_frames") is not None else "-")
         rollout = fmt(r.get("makespan")) + ("" if r.get("complete") or r.get("makespan") is None else " (incomplete)")
         lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {first} | "
-                     f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | {rollout} | "
-                     f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {r.get('opt_status', '-')} | "
+                     f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | "
+                     f"{fmt(r.get('policy_makespan', r.get('makespan')))} | {rollout} | "
+                     f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {fmt(p_ratio, '.2f')} | "
+                     f"{r.get('opt_status', '-')} | "
                      f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")
     ok_time = all(r["solved"] and r["wall_s"] <= 900 for r in rows)
     mean_ratio = statistics.mean(ratios) if ratios else None
@@ -365,11 +373,16 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
         and len(ratios) == len(rows) and mean_ratio <= 1.25
     lines.append(f"\n{sum(r['solved'] for r in rows)}/{len(rows)} solved, "
                  f"every lot solved within 15 min: {'yes' if ok_time else 'no'}; "
-                 f"mean makespan ratio {fmt(mean_ratio, '.3f')} over {len(ratios)} complete rollouts (target <= 1.25); "
+                 f"mean makespan ratio {fmt(mean_ratio, '.3f')} over {len(ratios)} complete rollouts (target <= 1.25; "
+                 f"the policy's own schedules: {fmt(_avg(policy_ratios), '.3f')}); "
                  f"{sum(bool(r.get('verified')) for r in rows)}/{len(rows)} optimised and verified")
     if skipped:
         lines.append(f"skipped (no plan): {', '.join(skipped)}")
     return "\n".join(lines), ok
+
+
+def _avg(vals: list[float]) -> float | None:
+    return statistics.mean(vals) if vals else None
 
 
 def load_scenario_cars(scenario: str):

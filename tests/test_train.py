@@ -210,6 +210,17 @@ def test_eval_rank_success_then_makespan_then_collisions():
         (4, 2, 6), (3, 0, 4), (3, 0, 5), (3, 0, 9)]
 
 
+def test_eval_rank_prefers_the_shorter_retimed_makespan():
+    def ev(makespan, retimed, collisions=0):
+        return {"success": True, "makespan": makespan, "makespan_retimed": retimed, "collisions": collisions,
+                "arrived": 4, "makespan_arrived": makespan}
+
+    # the strategies cr-rollout writes are the retimed ones: 13 -> 7 beats 8 -> 8; at equal retimed
+    # makespans the policy's own shorter schedule wins; not retimed (train.retime=false): its own makespan
+    ranked = sorted([ev(8, 8), ev(13, 7), ev(9, 7), ev(7, None)], key=eval_rank, reverse=True)
+    assert [(e["makespan"], e["makespan_retimed"]) for e in ranked] == [(7, None), (9, 7), (13, 7), (8, 8)]
+
+
 def test_makespan_lower_bound_from_single_car_bfs():
     from cr_torchrl.envs.options import EnvOptions
 
@@ -409,7 +420,7 @@ def test_learns_parking_1v_and_keeps_the_best(tmp_path):
     """The default preset on one car, evaluated often and with a shorter epsilon decay: the greedy rollout
     must arrive with no collision (fixed seed); training goes on past the first solve (train.stop=best)
     until the makespan reaches the single-car lower bound or the patience is spent; policy.pt is the best
-    evaluation, and cr-rollout reproduces its makespan."""
+    evaluation (ranked by the makespan after retiming), and cr-rollout reproduces both makespans."""
     from cr_opt.strategies import load_strategies
     from cr_torchrl.rollout import main as rollout_main
 
@@ -419,15 +430,18 @@ def test_learns_parking_1v_and_keeps_the_best(tmp_path):
     res = train(cfg, tmp_path)
     assert res["solved"], res
     first, best = res["first_solve"], res["best"]
-    assert best["success"] and best["makespan"] <= first["makespan"] and res["best_makespan"] == best["makespan"]
+    retimed = res["best_makespan_retimed"]
+    assert best["success"] and res["best_makespan"] == best["makespan"] and retimed == best["makespan_retimed"]
+    assert retimed <= best["makespan"] and retimed <= first["makespan_retimed"] <= first["makespan"]
     assert res["stopped"] in ("lower bound reached", "patience")
     if res["stopped"] == "lower bound reached":
-        assert best["makespan"] == res["lower_bound"] == 7
+        assert retimed == res["lower_bound"] == 7
     else:
         assert res["frames"] >= first["frames"] * 2
     assert rollout_main([str(tmp_path), "-o", str(tmp_path / "s.json")]) == 0
     st = load_strategies(tmp_path / "s.json")
-    assert st.complete and st.makespan == best["makespan"] and st.source["kind"] == "dqn"
+    assert st.complete and st.makespan == retimed and st.source["kind"] == "dqn"
+    assert st.source["policy_makespan"] == best["makespan"]
     # trained under the body rules (the default): the rollout passes cr-plan's strict replay check
     assert res["rules"] == "body" and st.source["rules"]["rules"] == "body"
     chk = subprocess.run([sys.executable, "-m", "cr_torchrl.planner.cli", "--check", str(tmp_path / "s.json"),
@@ -435,6 +449,7 @@ def test_learns_parking_1v_and_keeps_the_best(tmp_path):
                          env=ENV, capture_output=True, text=True)
     assert chk.returncode == 0, chk.stdout + chk.stderr
     scalars, _ = _tb(tmp_path)
-    bm = scalars["eval/best_makespan"]
-    assert bm and bm[-1].value == best["makespan"] and all(a.value >= b.value for a, b in zip(bm, bm[1:]))
+    assert scalars["eval/best_makespan"][-1].value == best["makespan"]
+    bm = scalars["eval/best_makespan_retimed"]
+    assert bm and bm[-1].value == retimed and all(a.value >= b.value for a, b in zip(bm, bm[1:]))
     assert "eval/makespan_arrived" in scalars
