@@ -268,8 +268,12 @@ def main(argv: list[str] | None = None) -> int:
     strategies = to_strategies(res, source)
     retimed = None
     if res.complete and not args.no_retime:
-        retimed = retime(strategies, options.grid_rules(), time_budget_s=args.retime_seconds)
-        strategies = retimed.strategies
+        try:
+            retimed = retime(strategies, options.grid_rules(), time_budget_s=args.retime_seconds)
+            strategies = retimed.strategies
+        except Exception as e:  # noqa: BLE001 - retiming is an improvement; the policy's schedule is kept
+            print(f"cr-rollout: warning: retiming failed ({type(e).__name__}: {e}); writing the policy's own "
+                  "schedule", file=sys.stderr)
     out = write_strategies(args.output, strategies)
     png = Path(args.png) if args.png else Path(out).with_suffix(".png")
     try:

@@ -504,7 +504,12 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
 
         key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
         if retime_cache.get("key") != key:
-            retime_cache.update(key=key, value=retime(to_strategies(res, {"kind": "dqn"}), eval_rules).makespan)
+            try:
+                value = retime(to_strategies(res, {"kind": "dqn"}), eval_rules).makespan
+            except Exception as e:  # noqa: BLE001 - an evaluation must not end the run; rank it unretimed
+                print(f"[cr-train] warning: retiming the evaluation failed ({type(e).__name__}: {e})", flush=True)
+                value = None
+            retime_cache.update(key=key, value=value)
         return retime_cache["value"]
 
     def log_strip(res) -> None:

@@ -167,8 +167,10 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
         rs = [r for r in rows if r["scenario"] == sc]
         lines.append(f"\n{sc}: {sum(r['solved'] for r in rs)}/{len(rs)} solved; mean best makespan "
                      f"{fmt(_mean(rs, 'best_makespan'), '.2f')} (at the first solve: "
-                     f"{fmt(_mean(rs, 'first_makespan'), '.2f')}); mean makespan of the strategies cr-rollout "
-                     f"writes (retimed) {fmt(_mean(rs, 'makespan'), '.2f')}; longest wall-clock "
+                     f"{fmt(_mean(rs, 'first_makespan'), '.2f')}); the strategies cr-rollout writes (retimed): mean "
+                     f"makespan {fmt(_mean(rs, 'makespan'), '.2f')} over the {len(rs)} rollouts, "
+                     f"{fmt(_mean([r for r in rs if r['solved']], 'makespan'), '.2f')} over the "
+                     f"{sum(r['solved'] for r in rs)} solved runs; longest wall-clock "
                      f"{max(r['wall_s'] for r in rs):.0f} s; {sum(r['wall_s'] <= 360 for r in rs)}/{len(rs)} "
                      f"within 6 min (target: mean best makespan <= 8, each seed within 6 min)")
     return "\n".join(lines)

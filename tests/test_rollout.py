@@ -138,3 +138,51 @@ def test_legal_actions_mask_at_start():
     for a in np.nonzero(~m)[0]:
         res = core.step(core.reset(1), np.array([[a]]))
         assert res.collided[0, 0] and (res.state.front == st.front).all()
+
+
+def _waiting_1v(monkeypatch):
+    """cr-rollout's rollout replaced by PATH_1V with two waits at the start (10 steps; a greedy policy that
+    waits would repeat a state, which the rollout ends as a loop, so the waits are put in by hand)."""
+    from dataclasses import replace
+
+    import cr_torchrl.rollout as ro
+
+    real = ro.rollout_net
+
+    def waiting(net, sc, options, legal):
+        res = real(Scripted(PATH_1V), "parking_1v", options, legal=False)
+        return replace(res, states={k: [v[0], v[0], *v] for k, v in res.states.items()}, steps=res.steps + 2)
+
+    monkeypatch.setattr(ro, "rollout_net", waiting)
+
+
+def test_cli_retimes_by_default_and_keeps_the_policy_makespan(tmp_path, monkeypatch, capsys):
+    _waiting_1v(monkeypatch)
+    _untrained_policy(tmp_path / "policy.pt", scenario="parking_1v")
+    out = tmp_path / "s.json"
+    assert main([str(tmp_path), "-o", str(out)]) == 0
+    st = load_strategies(out)
+    # the two waits dropped, and the path shortcut to the car's single-car optimum (7 moves under plain rules)
+    assert st.complete and st.makespan == 7
+    assert st.source["policy_makespan"] == len(PATH_1V) + 2 and st.source["retimed"]["makespan_before"] == 10
+    assert "retimed: makespan 10 -> 7" in capsys.readouterr().out
+    from cr_torchrl.planner.check import check_strategies
+
+    assert check_strategies(st, rules="plain")
+    assert main([str(tmp_path), "-o", str(out), "--no-retime"]) == 0
+    assert load_strategies(out).makespan == 10
+
+
+def test_cli_writes_the_policy_schedule_when_retiming_fails(tmp_path, monkeypatch, capsys):
+    import cr_torchrl.rollout as ro
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    _waiting_1v(monkeypatch)
+    monkeypatch.setattr(ro, "retime", broken)
+    _untrained_policy(tmp_path / "policy.pt", scenario="parking_1v")
+    out = tmp_path / "s.json"
+    assert main([str(tmp_path), "-o", str(out)]) == 0
+    assert load_strategies(out).makespan == 10
+    assert "retiming failed (RuntimeError: boom)" in capsys.readouterr().err
