@@ -504,12 +504,13 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
 
         key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
         if retime_cache.get("key") != key:
+            t0 = time.time()
             try:
                 value = retime(to_strategies(res, {"kind": "dqn"}), eval_rules).makespan
             except Exception as e:  # noqa: BLE001 - an evaluation must not end the run; rank it unretimed
                 print(f"[cr-train] warning: retiming the evaluation failed ({type(e).__name__}: {e})", flush=True)
                 value = None
-            retime_cache.update(key=key, value=value)
+            retime_cache.update(key=key, value=value, seconds=retime_cache.get("seconds", 0.0) + time.time() - t0)
         return retime_cache["value"]
 
     def log_strip(res) -> None:
@@ -708,7 +709,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                   "best_makespan_retimed": strategy_makespan(best) if best["success"] else None,
                   "first_solve": S.first_solve, "best": best, "final": final,
                   "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
-                  "wall_s": wall_s, "run_dir": str(run_dir), "seed": seed, "preset": cfg.preset,
+                  "wall_s": wall_s, "retime_s": retime_cache.get("seconds", 0.0), "run_dir": str(run_dir),
+                  "seed": seed, "preset": cfg.preset,
                   "backend": cfg.env.backend, "replay": "prioritized" if prioritized else "uniform",
                   "rules": str(cfg.env.rules), "grid_rules": eval_env_rules(eval_env)}
         atomic_write_json(run_dir / "result.json", result)

@@ -104,7 +104,7 @@ def check_strategies(strategies: Strategies | str | Path | dict[str, Any], *, ru
             if not live[k] or t >= len(seqs[k]):
                 continue  # done, or its list ended without arriving (it waits where it is)
             nxt = seqs[k][t]
-            a = _action(core, cur[k], nxt)
+            a = action_between(core, cur[k], nxt)
             if a is None:
                 return fail(k, t, f"{_cells(cur[k])} -> {_cells(nxt)} is not one grid action")
             act[k], target[k] = a, nxt
@@ -164,7 +164,7 @@ def illegal_step_report(error: StrategiesError, data: str | Path | dict) -> Chec
     return CheckReport(ok=False, car=data["vehicles"][k]["id"], step=step, reason=reason)
 
 
-def _action(core, prev: Pose2, nxt: Pose2) -> int | None:
+def action_between(core, prev: Pose2, nxt: Pose2) -> int | None:
     """The action whose kinematics turn ``prev`` into ``nxt`` (None if there is none)."""
     f = np.broadcast_to(np.array(prev.front), (N_ACTIONS, 2))
     b = np.broadcast_to(np.array(prev.back), (N_ACTIONS, 2))

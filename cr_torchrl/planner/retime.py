@@ -91,15 +91,12 @@ def cut_loops(path: list[Pose2]) -> tuple[list[Pose2], int]:
 
 def _actions(core: GridCore, path: list[Pose2]) -> np.ndarray:
     """The grid action of each move of ``path``."""
-    acts = []
-    for a, b in zip(path[:-1], path[1:]):
-        f = np.broadcast_to(np.array(a.front), (7, 2))
-        bk = np.broadcast_to(np.array(a.back), (7, 2))
-        nf, nb = core.apply(f, bk, np.arange(7))
-        hit = np.nonzero((nf == np.array(b.front)).all(-1) & (nb == np.array(b.back)).all(-1))[0]
-        if len(hit) == 0:
-            raise ValueError(f"{a} -> {b} is not one grid move")
-        acts.append(int(hit[0]))
+    from cr_torchrl.planner.check import action_between
+
+    acts = [action_between(core, a, b) for a, b in zip(path[:-1], path[1:])]
+    if None in acts:
+        k = acts.index(None)
+        raise ValueError(f"{path[k]} -> {path[k + 1]} is not one grid move")
     return np.array(acts, dtype=np.int64)
 
 
@@ -146,6 +143,7 @@ def _schedule(core: GridCore, paths: list[list[Pose2]], bound: int, node_budget:
     ps = _PathSet(core, paths)
     n, L = len(paths), ps.L
     subsets = np.array(list(itertools.product([False, True], repeat=n))[1:], dtype=bool)  # [S, n], no all-stop
+    batch = max(1, min(batch, (1 << 16) // len(subsets)))  # at most ~65k joint steps per core call
 
     start = np.zeros(n, dtype=np.int64)
     parent: dict[bytes, bytes | None] = {start.tobytes(): None}
