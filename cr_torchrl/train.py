@@ -292,6 +292,11 @@ def eval_rank(ev: dict[str, Any]) -> tuple:
     return (0, ev["arrived"], -ev["collisions"], -(ev["makespan_arrived"] or 0))
 
 
+def rollout_key(res) -> str:
+    """What identifies a rollout's schedule (every car's cells at every step): the caches' key."""
+    return repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
+
+
 def strategy_makespan(ev: dict[str, Any]) -> int:
     """The makespan of the strategies a successful evaluation gives: retimed where it was retimed."""
     m = ev.get("makespan_retimed")
@@ -502,7 +507,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             return None
         from cr_torchrl.planner.retime import retime
 
-        key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
+        key = rollout_key(res)
         if retime_cache.get("key") != key:
             t0 = time.time()
             try:
@@ -517,7 +522,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
         """The Fig. 7 strip (``cr-figures steps``) of the rollout; redrawn only when the rollout changed."""
         from cr_torchrl.viz import strip_array
 
-        key = repr(sorted((k, [(p.front, p.back) for p in v]) for k, v in res.states.items()))
+        key = rollout_key(res)
         if strip_cache.get("key") != key:
             strip_cache.update(key=key, img=strip_array(to_strategies(res, {"kind": "dqn"})))
         logger.experiment.add_image("eval/rollout", strip_cache["img"], global_step=S.frames, dataformats="HWC")
