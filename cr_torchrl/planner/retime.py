@@ -319,11 +319,12 @@ def retime(strategies: Strategies, rules: str | Rules = "body", *, shortcuts: bo
         paths, sched = _shortcuts(core, best[1], len(best[0]) - 1, node_budget, deadline, result)
         if sched is not None:
             best = (sched, paths, best[2])
-    result.seconds = time.monotonic() - t0
     if best is None:
+        result.seconds = time.monotonic() - t0
         return result
     sched, paths, loops = best
     sched = _compact(core, paths, sched)
+    result.seconds = time.monotonic() - t0
     states = {}
     for j, i in enumerate(ids):
         L = len(paths[j]) - 1
