@@ -11,7 +11,10 @@ Two shapes are configured (``model=small``, the default, and ``model=nature``; f
 * ``small``: the fixed cell decoder (one-hot object class per grid cell), a 1 x 1 convolution per cell, a
   3 x 3 / stride-2 convolution, then an MLP head; the two convs run as one table lookup (``_folded``). Three
   forward passes and one backward on 256 car-samples (a double-DQN update) took about 29 ms on one CPU
-  thread and 23 ms on two, against 93 ms and 45 ms as two convs (2-core machine, 2026-12-20).
+  thread and 23 ms on two, against 93 ms and 45 ms as two convs (2-core machine, 2026-12-20). The conv
+  bias folded into the table, an in-place ReLU and the head reading the lookup's output in its own (h, w, c)
+  order took that update to 0.75x on two threads and 0.85x on one (in-process A/B, 8 alternations each,
+  2026-12-21).
 * ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
   strides, Linear 512), the paper's network.
 """
@@ -132,6 +135,11 @@ class SharedCNN(nn.Module):
             # zero padding outside the grid (its table row is zero, as the padded input of the conv is)
             self.register_buffer("fold_offsets", torch.arange(kh * kw).view(1, 1, 1, kh, kw)
                                  * (self.decoder.n_out + 1), persistent=False)
+        # when the second conv's output goes straight into the head's first Linear (Flatten only between),
+        # that Linear reads it in (h, w, c) order with its weight permuted to match: no copy of the activations
+        # into (c, h, w) order (see _folded)
+        self.fold_head = (self.fold and len(self.features) == 5 and len(self.head) > 0
+                          and isinstance(self.head[0], nn.Linear))
 
     def _prep(self, x: torch.Tensor) -> torch.Tensor:
         if self.decoder is not None:
@@ -164,6 +172,9 @@ class SharedCNN(nn.Module):
             cls = self.decoder.classes_of(x) if self.decoder is not None else None
         if cls is None:
             feat = self.features(x.float().div_(255.0))
+        elif self.fold_head:
+            feat = None
+            h = self.head[1:](self._folded(cls))
         elif self.fold:
             feat = self._folded(cls)
         elif self.lookup:
@@ -175,27 +186,36 @@ class SharedCNN(nn.Module):
             feat = self.features[1:](y)
         else:
             feat = self.features(nn.functional.one_hot(cls, self.decoder.n_out).permute(0, 3, 1, 2).float())
-        h = self.head(feat)
+        if feat is not None:
+            h = self.head(feat)
         q = self.out(h)
         if self.value is not None:
             q = self.value(h) + q - q.mean(-1, keepdim=True)
         return q.reshape(*lead, q.shape[-1])
 
     def _folded(self, cls: torch.Tensor) -> torch.Tensor:
-        """The first two conv layers (and their ReLUs) on cell classes ``[b, h, w]`` as one table lookup."""
+        """The first two conv layers (and their ReLUs) on cell classes ``[b, h, w]`` as one table lookup; with
+        ``fold_head``, also the head's first Linear (before its activation)."""
         first, second = self.features[0], self.features[2]
         (kh, kw), (sh, sw), (ph, pw) = second.kernel_size, second.stride, second.padding
         n = self.decoder.n_out
         rows = torch.relu(first.weight[:, :, 0, 0].t() + first.bias)  # [classes, C1]: the first layer's outputs
         rows = torch.cat([rows, rows.new_zeros(1, rows.shape[1])])  # the padding class
-        table = torch.einsum("omhw,cm->hwco", second.weight, rows).reshape(kh * kw * (n + 1), -1)
+        table = torch.einsum("omhw,cm->hwco", second.weight, rows).reshape(kh * kw, n + 1, -1)
+        # the second conv's bias in the rows of kernel position 0: every window has exactly one entry there,
+        # so each output gets it once (one add on the small table, not on every output)
+        table = torch.cat([table[:1] + second.bias, table[1:]]).reshape(kh * kw * (n + 1), -1)
         b = cls.shape[0]
         padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n)
         win = padded.unfold(1, kh, sh).unfold(2, kw, sw)  # [b, oh, ow, kh, kw]: the classes under the kernel
         oh, ow = win.shape[1], win.shape[2]
-        y = _BagSum.apply(table, (win + self.fold_offsets).reshape(b * oh * ow, kh * kw))
-        y = torch.relu(y + second.bias).view(b, oh, ow, -1).permute(0, 3, 1, 2)
-        return self.features[4:](y)
+        y = _BagSum.apply(table, (win + self.fold_offsets).reshape(b * oh * ow, kh * kw)).relu_()  # [b*oh*ow, C2]
+        if not self.fold_head:
+            return self.features[4:](y.view(b, oh, ow, -1).permute(0, 3, 1, 2))
+        lin = self.head[0]
+        # the Linear's weight from (c, h, w) to (h, w, c) order: the same function, without copying y
+        w = lin.weight.view(lin.out_features, y.shape[1], oh, ow).permute(0, 2, 3, 1).reshape(lin.out_features, -1)
+        return nn.functional.linear(y.view(b, -1), w, lin.bias)
 
 
 class _BagSum(torch.autograd.Function):

@@ -110,6 +110,22 @@ def make_replay_buffer(cfg: DictConfig, run_dir: Path, seed: int):
                                   generator=gen)
 
 
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks of up to 64 MiB for reuse instead of returning them to the
+    kernel. Every gradient step allocates and frees the same activation tensors of 1-2 MB; under glibc's
+    default thresholds many of them are fresh mmaps whose pages the kernel zeroes again each time. Same
+    results; a no-op (False) where the C library is not glibc."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters (malloc.h)
+        return bool(libc.mallopt(m_mmap_threshold, 64 << 20)) and bool(libc.mallopt(m_trim_threshold, 256 << 20))
+    except (OSError, AttributeError):
+        return False
+
+
 def linear(start: float, end: float, frac: float) -> float:
     frac = min(max(frac, 0.0), 1.0)
     return start + (end - start) * frac
@@ -409,6 +425,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(cfg.num_threads))
+    keep_freed_memory()
     seed = int(cfg.seed)
     torch.manual_seed(seed)  # exploration and init; replay sampling has its own generator (the world is deterministic)
 
@@ -527,7 +544,16 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             strip_cache.update(key=key, img=strip_array(to_strategies(res, {"kind": "dqn"})))
         logger.experiment.add_image("eval/rollout", strip_cache["img"], global_step=S.frames, dataformats="HWC")
 
+    eval_seconds = [0.0]  # this process's seconds in evaluate() (rollout, retiming, strip, policy.pt)
+
     def evaluate() -> dict[str, Any]:
+        t0 = time.time()
+        try:
+            return _evaluate()
+        finally:
+            eval_seconds[0] += time.time() - t0
+
+    def _evaluate() -> dict[str, Any]:
         res = greedy_rollout(policy, eval_env)
         S.evals += 1
         ev = {"frames": S.frames, "agent_steps": S.agent_steps, "success": res.success, "complete": res.complete,
@@ -714,7 +740,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                   "best_makespan_retimed": strategy_makespan(best) if best["success"] else None,
                   "first_solve": S.first_solve, "best": best, "final": final,
                   "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
-                  "wall_s": wall_s, "retime_s": retime_cache.get("seconds", 0.0), "run_dir": str(run_dir),
+                  "wall_s": wall_s, "retime_s": retime_cache.get("seconds", 0.0), "eval_s": eval_seconds[0],
+                  "run_dir": str(run_dir),
                   "seed": seed, "preset": cfg.preset,
                   "backend": cfg.env.backend, "replay": "prioritized" if prioritized else "uniform",
                   "rules": str(cfg.env.rules), "grid_rules": eval_env_rules(eval_env)}

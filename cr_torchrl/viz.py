@@ -105,10 +105,10 @@ def strip_figure(strategies: Strategies, cols: int | None = None, max_panels: in
             continue
         t = shown_steps[panel]
         ax.imshow(img, origin="lower", extent=(x0, x1 + 1, y0, y1 + 1), interpolation="nearest")
-        for x in range(x0, x1 + 2):
-            ax.plot([x, x], [y0, y1 + 1], color=GRID_COLOR, lw=0.3)
-        for y in range(y0, y1 + 2):
-            ax.plot([x0, x1 + 1], [y, y], color=GRID_COLOR, lw=0.3)
+        # the grid lines as two collections (one artist each, not one per line: the strip draws in a third of
+        # the time, which matters as TensorBoard's eval/rollout at every evaluation)
+        ax.vlines(range(x0, x1 + 2), y0, y1 + 1, colors=GRID_COLOR, lw=0.3)
+        ax.hlines(range(y0, y1 + 2), x0, x1 + 1, colors=GRID_COLOR, lw=0.3)
         poses = poses_at(strategies, t)
         for k, v in enumerate(sc.vehicles):  # goals of the cars still driving
             if done_at[v.id] is not None and t >= done_at[v.id]:
@@ -137,7 +137,9 @@ def strip_figure(strategies: Strategies, cols: int | None = None, max_panels: in
                                       else f"cars {', '.join(arrived)} arrive)")
         else:
             label = f"t = {t}"
-        ax.set_title(label, fontsize=8, pad=2)
+        # y given: matplotlib skips its automatic title placement (which measures every axis; with the axes
+        # off it would put the title at 1.0 too)
+        ax.set_title(label, fontsize=8, pad=2, y=1.0)
     src = strategies.source or {}
     title = f"{sc.name}: {src.get('kind', '?')}, makespan {strategies.makespan}"
     if src.get("kind") == "planner":

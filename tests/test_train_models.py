@@ -44,21 +44,23 @@ def test_shared_cnn_any_leading_dims_and_policy_file(tmp_path):
     assert isinstance(SharedCNN((3, 28, 28)), torch.nn.Module)
 
 
-@pytest.mark.parametrize("channels,kernels,strides,paddings,fold", [
-    ([16, 32], [1, 3], [1, 2], [0, 1], True),  # the default model: both convs folded into one table lookup
-    ([16, 32, 8], [1, 3, 3], [1, 2, 1], [0, 1, 1], True),  # a conv after the folded two
-    ([16, 8], [1, 2], [1, 1], [0, 0], True),  # even kernel, no padding
-    ([16], [1], [1], [0], False),  # one conv only: the one-hot matmul lookup
+@pytest.mark.parametrize("channels,kernels,strides,paddings,hidden,fold,fold_head", [
+    # the default model: both convs folded into one table lookup, read by the head's first Linear in place
+    ([16, 32], [1, 3], [1, 2], [0, 1], [32], True, True),
+    ([16, 32, 8], [1, 3, 3], [1, 2, 1], [0, 1, 1], [32], True, False),  # a conv after the folded two
+    ([16, 8], [1, 2], [1, 1], [0, 0], [32], True, True),  # even kernel, no padding
+    ([16, 32], [1, 3], [1, 2], [0, 1], [], True, False),  # no hidden layer: the output layer reads the convs
+    ([16], [1], [1], [0], [32], False, False),  # one conv only: the one-hot matmul lookup
 ])
-def test_lookup_equals_the_one_hot_conv(channels, kernels, strides, paddings, fold):
+def test_lookup_equals_the_one_hot_conv(channels, kernels, strides, paddings, hidden, fold, fold_head):
     """With the decoder and a 1 x 1 first conv, the forward pass looks the conv's weights up by class (and,
     with a second conv, the two convs' composed weights): the same function and gradients as the convs on
     the one-hot decoding."""
     cfg = {"name": "small", "channels": channels, "kernels": kernels, "strides": strides, "paddings": paddings,
-           "hidden": [32], "dueling": False, "legal_actions": True, "decode_cells": True}
+           "hidden": hidden, "dueling": False, "legal_actions": True, "decode_cells": True}
     torch.manual_seed(0)
     net = build_qnet(cfg, (3, 28, 28), ppc=2)
-    assert net.lookup and net.fold == fold
+    assert net.lookup and net.fold == fold and net.fold_head == fold_head
     core, rend = build_core("parking_4v", EnvOptions(pixels_per_cell=2))
     obs = torch.from_numpy(rend.render(core.reset(3)))  # [3, 4, 3, 28, 28]
     fast = net(obs)
