@@ -171,23 +171,20 @@ class SharedCNN(nn.Module):
             x = obs.reshape(-1, *obs.shape[-3:])
             cls = self.decoder.classes_of(x) if self.decoder is not None else None
         if cls is None:
-            feat = self.features(x.float().div_(255.0))
+            h = self.head(self.features(x.float().div_(255.0)))
         elif self.fold_head:
-            feat = None
-            h = self.head[1:](self._folded(cls))
+            h = self.head[1:](self._folded(cls))  # _folded applies the head's first Linear too
         elif self.fold:
-            feat = self._folded(cls)
+            h = self.head(self._folded(cls))
         elif self.lookup:
             conv = self.features[0]
             b, hh, ww = cls.shape
             w = conv.weight[:, :, 0, 0]  # [C_out, classes]
             onehot = torch.zeros(b * hh * ww, w.shape[1], dtype=w.dtype).scatter_(1, cls.reshape(-1, 1), 1.0)
             y = nn.functional.linear(onehot, w, conv.bias).view(b, hh, ww, -1).permute(0, 3, 1, 2)
-            feat = self.features[1:](y)
+            h = self.head(self.features[1:](y))
         else:
-            feat = self.features(nn.functional.one_hot(cls, self.decoder.n_out).permute(0, 3, 1, 2).float())
-        if feat is not None:
-            h = self.head(feat)
+            h = self.head(self.features(nn.functional.one_hot(cls, self.decoder.n_out).permute(0, 3, 1, 2).float()))
         q = self.out(h)
         if self.value is not None:
             q = self.value(h) + q - q.mean(-1, keepdim=True)

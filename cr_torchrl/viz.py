@@ -105,8 +105,8 @@ def strip_figure(strategies: Strategies, cols: int | None = None, max_panels: in
             continue
         t = shown_steps[panel]
         ax.imshow(img, origin="lower", extent=(x0, x1 + 1, y0, y1 + 1), interpolation="nearest")
-        # the grid lines as two collections (one artist each, not one per line: the strip draws in a third of
-        # the time, which matters as TensorBoard's eval/rollout at every evaluation)
+        # the grid lines as two collections, not one artist per line (with the titles below: 0.58 s instead of
+        # 1.0 s for parking_4v's strip, which TensorBoard's eval/rollout draws at every evaluation)
         ax.vlines(range(x0, x1 + 2), y0, y1 + 1, colors=GRID_COLOR, lw=0.3)
         ax.hlines(range(y0, y1 + 2), x0, x1 + 1, colors=GRID_COLOR, lw=0.3)
         poses = poses_at(strategies, t)
