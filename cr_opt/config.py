@@ -14,6 +14,7 @@ from typing import Any
 COSTS = ("paper", "authors")
 FINALS = ("paper", "authors")
 STEP_TIMES = ("shared", "per_step")
+STATIC_FORMS = ("obca", "halfplane", "halfplane_fixed")
 LINEAR_SOLVERS = ("mumps", "spral")  # what the casadi wheel ships; HSL is absent (and probing it can crash)
 MU_STRATEGIES = ("adaptive", "monotone")
 
@@ -130,6 +131,16 @@ class OptConfig:
     # (None: all of them); the exact check adds blocks where the clearance between them falls short. Off: at 2
     # of 5 a joint iteration cost a third less, but 2 of 7 tuning lots got slower and 1 ran out of time
     static_columns: int | None = None
+    # the joint stage's car-obstacle blocks: "obca" (the paper's, with duals) | "halfplane" (the body beyond the
+    # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed)
+    static_form: str = "obca"
+    halfplane_corners: float | None = None  # m: half-plane terms keep the body corners this near the nearest
+    # "halfplane_fixed": re-solves of a clean joint solution with its own directions (parking_4v: trajectories
+    # 19.5 s long instead of 20.7 s, OBCA 19.0 s, for 10 s more solving)
+    halfplane_refits: int = 0
+    # m: with half-plane blocks the joint stage also takes every obstacle this near a car's warm start (None:
+    # obstacle_margin only). Off: 1.5 m saved lot_s34_000 a round but made parking_4v and lot_s34_005 slower
+    halfplane_margin: float | None = None
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
@@ -194,6 +205,9 @@ class OptConfig:
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_corridor", allow_zero=True, allow_none=True)
         pos_num("time_limit", allow_none=True)
+        pos_num("halfplane_corners", allow_none=True)
+        pos_int("halfplane_refits", 0)
+        pos_num("halfplane_margin", allow_none=True)
         pos_num("dual_reg", allow_zero=True)
         pos_num("dual_norm_min", allow_zero=True)
         if self.dual_norm_min >= 1:
@@ -216,6 +230,7 @@ class OptConfig:
             raise OptConfigError("guided_retry", f"expected a list of positive factors, got {r!r}")
         self.guided_retry = tuple(float(q) for q in r)
         choice("step_time", STEP_TIMES)
+        choice("static_form", STATIC_FORMS)
         choice("cost", COSTS)
         choice("final", FINALS)
         choice("linear_solver", LINEAR_SOLVERS)

@@ -104,6 +104,38 @@ def polygon_distance(P: np.ndarray, Q: np.ndarray):
     return out[0] if np.ndim(P) == 2 and np.ndim(Q) == 2 else out
 
 
+def _closest_vectors(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Per pair, the vector from the closest point of an edge of Q to the closest vertex of P: (N, 2)."""
+    a = Q[:, None, :, :]
+    ab = np.roll(Q, -1, axis=1)[:, None, :, :] - a
+    ap = P[:, :, None, :] - a  # (N, n, m, 2)
+    t = np.clip(np.sum(ap * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-300), 0.0, 1.0)
+    d = (ap - t[..., None] * ab).reshape(len(P), -1, 2)
+    return d[np.arange(len(P)), np.argmin(np.sum(d * d, -1), axis=1)]
+
+
+def separating_normals(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Unit directions n, from Q towards P, that maximise the gap min n.p - max n.q over the vertices,
+    batched like :func:`polygon_distances`: ``(N, 2)``. For disjoint polygons that gap is their distance
+    (n joins the closest points); for overlapping ones it is minus the penetration depth (n is the best
+    edge normal of either polygon, by the separating axis theorem)."""
+    P, Q = _batch(P, Q)
+    cand = []
+    for R in (P, Q):
+        e = np.roll(R, -1, axis=1) - R
+        n = np.stack([e[..., 1], -e[..., 0]], -1)
+        n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+        cand += [n, -n]
+    v1, v2 = _closest_vectors(P, Q), -_closest_vectors(Q, P)
+    close = np.where((np.sum(v1 * v1, -1) <= np.sum(v2 * v2, -1))[:, None], v1, v2)
+    nrm = np.linalg.norm(close, axis=-1, keepdims=True)
+    cand.append((close / np.maximum(nrm, 1e-300))[:, None, :])
+    C = np.concatenate(cand, axis=1)  # (N, k, 2) candidate directions
+    gap = np.einsum("nkd,njd->nkj", C, P).min(-1) - np.einsum("nkd,njd->nkj", C, Q).max(-1)
+    gap = np.where((nrm[:, 0] > 1e-12)[:, None] | (np.arange(C.shape[1]) < C.shape[1] - 1)[None], gap, -np.inf)
+    return C[np.arange(len(C)), np.argmax(gap, axis=1)]
+
+
 def closest_points(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A pair of closest boundary points (p on P, q on Q) of two disjoint convex polygons (for plots)."""
     P, Q = np.asarray(P, float), np.asarray(Q, float)

@@ -27,6 +27,7 @@ counts and the exact clearances.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -523,22 +524,43 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
     """The car-car duals, then the joint OCP of ``guides`` from (Zc, Uc) at Ts0 with the exact check and
     re-solve (later rounds add blocks and start from the last round's primal-dual solution). Returns
     (converged with a clean exact check, the last joint status, the last converged (Z, U, Ts) or None);
-    ``on_converged(Z, U, Ts)`` is called on every converged round; ``extra`` goes into the records."""
+    ``on_converged(Z, U, Ts)`` is called on every converged round; ``extra`` goes into the records. With
+    ``static_form: halfplane_fixed`` a clean round is solved again ``halfplane_refits`` times with its own
+    directions; a re-fit round that fails or is not clean leaves the clean round before it."""
     scenario, config, say = run.scenario, run.config, run.say
     ids = sorted(guides)
+    obca = config.static_form == "obca"  # else the static blocks have no duals to warm-start
     run.check("joint_dual")
     pair_pts = pair_selection(scenario, guides, Zc, config)
+    if not obca and config.halfplane_margin is not None and config.obstacle_margin is not None:
+        for i in ids:  # blocks without duals are cheap: every obstacle a little farther away too
+            wide = static_selection(scenario, Zc[i], config.degree, config.halfplane_margin,
+                                    per_element=config.static_columns)
+            add = new_points(static_pts[i], {k[0]: us for k, us in wide.items()}, tag=HALFPLANE_TAG)
+            if add:
+                static_pts[i] = {**static_pts[i], **add}
     if config.tight_margin > 0:
         tight_static, tight_pairs = tight_points(scenario, guides, Zc, config, static_pts, pair_pts, tag=2)
         pair_pts = {**pair_pts, **tight_pairs}
         for i, add in tight_static.items():
             static_pts[i] = {**static_pts[i], **add}
-            static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
+            if obca:
+                static_duals[i] = _join(static_duals[i], _static_ws(run, Zc[i], add, i))
     pair_duals = _pair_ws(run, Zc, pair_pts)
     init = JointInit(Zc, Uc, static_duals, pair_duals, Ts0)
     warm = None
     status, out = "not run", None
-    for rnd in range(config.active_set_rounds + 1):
+    refits = config.halfplane_refits if config.static_form == "halfplane_fixed" else 0
+    clean_out = None  # a converged round with a clean exact check, when a re-fit round follows it
+    checks = 0
+
+    def keep_clean() -> tuple[bool, str, tuple]:
+        say(f"stage joint: the re-fitted round ended {status}; keeping the clean round before it")
+        if on_converged is not None:
+            on_converged(*clean_out)
+        return True, "Solve_Succeeded", clean_out
+
+    for rnd in itertools.count():
         run.check("joint")
         # round 0 may start from each car's single-car multipliers (its OBCA solve)
         mult = [sols[i] for i in ids if i in sols] if rnd == 0 and config.joint_multipliers else None
@@ -551,7 +573,7 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
-            return False, status, out
+            return keep_clean() if clean_out is not None else (False, status, out)
         Ts = step_times_of(sol)  # one, or one per grid step
         out = (Z, U, Ts)
         if on_converged is not None:
@@ -559,31 +581,45 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         chk = dense_check(scenario, guides, Z, U, Ts, config, pair_pts, static_pts, tag=rnd + 3)
         run.records[-1].extra.update(min_clearance_vehicles=_finite(chk.min_pair),
                                      min_clearance_static=_finite(chk.min_static))
-        if not config.active_set or chk.clean:
+        clean = not config.active_set or chk.clean
+        if clean and refits > 0:
+            # fixed half-plane directions restrict the cars: solve again with this solution's own directions
+            refits -= 1
+            clean_out = out
+            say("stage joint: clean; solving again with the half-plane directions of this solution")
+            init = JointInit(Z, U, static_duals, pair_duals_from(sol, pair_pts), Ts, clear=Zc)
+            warm = sol
+            continue
+        if clean:
             return True, status, out  # clean, or the check is off
-        if rnd == config.active_set_rounds:
+        if clean_out is not None:
+            return keep_clean()
+        if checks == config.active_set_rounds:
             say("stage joint: violations left after the last round (active_set_rounds)")
             return False, "violations left", out
+        checks += 1
         say(f"stage joint: exact check adds {sum(map(len, chk.new_pairs.values()))} car-car and "
             f"{sum(len(c) for p in chk.new_static.values() for c in p.values())} static points")
         sd: dict[int, StaticDuals | None] = {}
         for i in ids:
-            sd[i] = static_duals_from(sol, f"c{i}", static_pts[i])
+            sd[i] = static_duals_from(sol, f"c{i}", static_pts[i]) if obca else None
             if i in chk.new_static:
                 static_pts[i] = {**static_pts[i], **chk.new_static[i]}
-                sd[i] = _join(sd[i], _static_ws(run, Z[i], chk.new_static[i], i))
+                if obca:
+                    sd[i] = _join(sd[i], _static_ws(run, Z[i], chk.new_static[i], i))
         pd = pair_duals_from(sol, pair_pts)
         if chk.new_pairs:
             pair_pts = {**pair_pts, **chk.new_pairs}
             pd = _join(pd, _pair_ws(run, Z, chk.new_pairs))
-        init = JointInit(Z, U, sd, pd, Ts)
+        init = JointInit(Z, U, sd, pd, Ts, clear=Zc)
         warm = sol
-    return False, status, out
+    raise AssertionError("unreachable")
 
 
 SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves add
 CORRIDOR_TAG = 24  # block tag of the static points along a failed car's strategy (obstacle_corridor)
 STITCH_TAG = 25  # block tag of the static points around a car's stitched step-check path
+HALFPLANE_TAG = 26  # block tag of the static points that halfplane_margin adds in the joint stage
 OBCA_TAG = 30  # block tags of the static points that the OBCA stage's exact check adds (one per round)
 SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed
 # trajectories of the earlier cars leave no room, to the least overlap, which still helps the joint stage

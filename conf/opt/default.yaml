@@ -39,6 +39,10 @@ obstacle_margin: 0.75     # m, static blocks only where the warm start is closer
 obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the obstacles near its strategy too; null = off
 refine_points: 16        # uniform block points per element the exact check finds violated
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
+static_form: obca         # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
+halfplane_corners: null   # m, half-plane terms keep only the body corners this near the nearest (null = all four)
+halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
+halfplane_margin: null    # m, half-plane blocks: the joint stage also takes every obstacle this near a warm start (null = obstacle_margin only)
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best

@@ -22,6 +22,7 @@ from cr_opt.geometry import polygon_distance
 from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario, present_until
 from cr_opt.stages.car import add_car
+from cr_opt.stages.halfplanes import add_static_halfplanes, halfplane_rows
 from cr_opt.stages.nlp import NLP, Problem, Solution
 from cr_opt.stages.obca import (
     PairDuals,
@@ -101,6 +102,9 @@ class JointInit:
     static: dict[int, StaticDuals | None]
     pairs: PairDuals | None
     Ts: float | np.ndarray  # the shared step time, or one per grid step (config.step_time "per_step")
+    # half-plane blocks: trajectories clear of the obstacles (the joint stage's first warm start), whose
+    # directions serve where Z is inside an obstacle (from inside, the shortest way out may be the wrong side)
+    clear: dict[int, np.ndarray] | None = None
 
 
 def joint_steps(guides: dict[int, CarGuide]) -> int:
@@ -132,9 +136,18 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
         h = Ts / E if K == 1 or not g.K else step_element_lengths(Ts, g.K, E)
         car = add_car(nlp, scenario, g, config, h, f"c{i}")
         Zsym[i] = car.Z
-        add_static_obca(nlp, f"c{i}", lambda us, Z=car.Z: states_at(Z, us, config.degree), scenario,
-                        static_points[i], config.d_min + config.clearance_margin, init.static.get(i),
-                        config.dual_reg, config.dual_norm_min, config.soft_joint)
+
+        def at(us, Z=car.Z):
+            return states_at(Z, us, config.degree)
+
+        if config.static_form != "obca":  # directions from this round's warm start
+            add_static_halfplanes(nlp, f"c{i}", at, scenario, static_points[i], config.d_min + config.clearance_margin,
+                                  halfplane_rows(scenario, init.Z[i], static_points[i], config.degree,
+                                                 config.static_form == "halfplane", config.halfplane_corners,
+                                                 None if init.clear is None else init.clear.get(i)))
+        else:
+            add_static_obca(nlp, f"c{i}", at, scenario, static_points[i], config.d_min + config.clearance_margin,
+                            init.static.get(i), config.dual_reg, config.dual_norm_min, config.soft_joint)
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
                   config.d_min + config.clearance_margin, init.pairs, config.dual_reg, config.dual_norm_min,
                   config.soft_joint)

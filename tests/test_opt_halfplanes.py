@@ -1,0 +1,129 @@
+"""Half-plane static blocks (``static_form: halfplane | halfplane_fixed``): the geometry they rest on, and
+joint solves with them."""
+
+import casadi as ca
+import numpy as np
+import pytest
+from opt_helpers import DATA, exact_distance
+
+from cr_opt.config import OptConfig
+from cr_opt.geometry import polygon_distances, separating_normals
+from cr_opt.polytopes import body_vertices
+from cr_opt.solve import solve
+from cr_opt.stages.halfplanes import add_static_halfplanes, halfplane_rows, support_cone
+from cr_opt.stages.nlp import NLP
+from cr_opt.strategies import load_strategies
+
+
+def _box(cx, cy, w, h, a):
+    c, s = np.cos(a), np.sin(a)
+    L = np.array([[-w, -h], [w, -h], [w, h], [-w, h]]) / 2
+    return np.stack([cx + c * L[:, 0] - s * L[:, 1], cy + s * L[:, 0] + c * L[:, 1]], -1)
+
+
+def _random_boxes(rng, n):
+    return np.array([_box(*rng.uniform(-3, 3, 2), *rng.uniform(0.5, 4, 2), rng.uniform(-3, 3)) for _ in range(n)])
+
+
+def _gap(n, P, Q):
+    return np.einsum("nd,njd->nj", n, P).min(-1) - np.einsum("nd,njd->nj", n, Q).max(-1)
+
+
+def test_separating_normals_attain_the_signed_distance_and_no_direction_does_better():
+    rng = np.random.default_rng(3)
+    P, Q = _random_boxes(rng, 400), _random_boxes(rng, 400)
+    n = separating_normals(P, Q)
+    d = polygon_distances(P, Q)
+    assert 0.2 < (d > 0).mean() < 0.8  # both disjoint and overlapping pairs
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.allclose(_gap(n, P, Q), d, atol=1e-9)
+    ang = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
+    D = np.stack([np.cos(ang), np.sin(ang)], -1)
+    best = (np.einsum("ad,njd->naj", D, P).min(-1) - np.einsum("ad,njd->naj", D, Q).max(-1)).max(1)
+    assert np.all(best <= d + 1e-9) and np.all(best >= d - 5e-3)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_support_cone_is_where_the_supporting_vertices_bound_the_obstacle(seed):
+    rng = np.random.default_rng(seed)
+    W = _box(*rng.uniform(-2, 2, 2), *rng.uniform(0.5, 3, 2), rng.uniform(-3, 3))
+    e = np.roll(W, -1, 0) - W
+    faces = np.arctan2(-e[:, 0], e[:, 1])  # the outward edge normals: a face supports there
+    for a in [*rng.uniform(-np.pi, np.pi, 20), *faces]:
+        n = np.array([np.cos(a), np.sin(a)])
+        sup, lo, hi = support_cone(W, n)
+        assert lo <= a + 1e-12 and hi >= a - 1e-12 and hi - lo < np.pi + 1e-9
+        for t in np.linspace(lo, hi, 50):
+            pr = W @ [np.cos(t), np.sin(t)]
+            assert pr[sup].max() >= pr.max() - 1e-9  # exact inside the cone
+        for t in (lo - 0.05, hi + 0.05):  # and no wider than it must be
+            pr = W @ [np.cos(t), np.sin(t)]
+            assert pr[sup].max() < pr.max() - 1e-6
+
+
+@pytest.mark.parametrize("form", ["halfplane", "halfplane_fixed"])
+def test_a_halfplane_block_keeps_the_body_clear_of_the_obstacle(form):
+    """A car pose pulled into an obstacle by its objective stops d_min away, not inside."""
+    sc = load_strategies(DATA / "opt_1v_backout.json").scenario
+    O = np.asarray(sc.obstacles[0], float)
+    c = O.mean(axis=0)
+    start = np.array([c[0], O[:, 1].max() + sc.vehicle.width / 2 + 2.0])  # 2 m above it, heading along it
+    Z0 = np.array([[start[0]], [start[1]], [0.0]])
+    pts = {(0, 0): [0.0]}
+    rows = halfplane_rows(sc, Z0, pts, degree=1, turn=form == "halfplane")
+    nlp = NLP("t")
+    z = nlp.var("z", 3, 1, -np.inf, np.inf, Z0)
+    add_static_halfplanes(nlp, "", lambda us: z, sc, pts, 0.05, rows)
+    nlp.minimize(ca.sumsqr(z[:2] - ca.DM(c)))  # the obstacle's centre
+    sol = nlp.build(OptConfig()).solve()
+    assert sol.success
+    x, y, psi = np.asarray(sol.values["z"]).ravel()
+    d = exact_distance(body_vertices(sc.vehicle, x, y, psi)[0], O)
+    assert d == pytest.approx(0.05, abs=2e-3)
+    assert y < start[1] - 1.5  # it did move towards it
+
+
+@pytest.mark.parametrize("form", ["halfplane", "halfplane_fixed"])
+def test_two_cars_solve_and_verify_with_halfplane_blocks(form):
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    base = dict(degree=3, elements_per_step=2)
+    ref = solve(s, OptConfig(**base))
+    r = solve(s, OptConfig(**base, static_form=form))
+    assert r.status == "solved" and r.verification["passed"], r.verification
+    joint = [st for st in r.stages if st.name == "joint"]
+    ref_joint = [st for st in ref.stages if st.name == "joint"]
+    assert joint[0].extra["variables"] < ref_joint[0].extra["variables"]  # no static duals
+    if form == "halfplane":  # exact inside the cones: the same optimum, within IPOPT's tolerance
+        assert sum(r.step_times) == pytest.approx(sum(ref.step_times), rel=0.03)
+
+
+def test_a_failed_refit_round_keeps_the_clean_round_before_it(monkeypatch):
+    import cr_opt.solve as S
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    calls = []
+    real = S.build_joint
+
+    def build(*a, **k):  # every joint round after the first fails, with NaN for its values
+        prob = real(*a, **k)
+        calls.append(1)
+        if len(calls) > 1:
+            solve_ = prob.solve
+
+            def failing():
+                sol = solve_()
+                sol.success, sol.status = False, "Infeasible_Problem_Detected"
+                sol.values = {key: np.full_like(np.asarray(v, float), np.nan) for key, v in sol.values.items()}
+                return sol
+
+            prob.solve = failing
+        return prob
+
+    monkeypatch.setattr(S, "build_joint", build)
+    lines: list[str] = []
+    r = solve(s, OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed", halfplane_refits=1),
+              progress=lines.append)
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert len(joint) == 2 and joint[0].success and not joint[1].success
+    assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
+    assert any("keeping the clean round before it" in m for m in lines)
