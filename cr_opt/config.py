@@ -139,7 +139,7 @@ class OptConfig:
     # 19.5 s long instead of 20.7 s, OBCA 19.0 s, for 10 s more solving)
     halfplane_refits: int = 0
     # m: with half-plane blocks the joint stage also takes every obstacle this near a car's warm start (None:
-    # obstacle_margin only). Off: 1.5 m saved lot_s34_000 a round but made parking_4v and lot_s34_005 slower
+    # obstacle_margin only). Off: 1.5 m made parking_4v and lot_s34_005 slower, lot_s34_000 no faster
     halfplane_margin: float | None = None
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
