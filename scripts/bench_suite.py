@@ -91,8 +91,9 @@ def solve_one(name: str, planned, config: OptConfig, out: Path | None, label: st
 
 
 def generate(seed: int, n: int, cars: str, folder: Path) -> list[Path]:
-    subprocess.run(["cr-lots", "-n", str(n), "--seed", str(seed), "--cars", cars, "-o", str(folder)], check=True,
-                   stdout=subprocess.DEVNULL)
+    # this interpreter's cr-lots (``python -m``): a virtual environment need not be activated
+    subprocess.run([sys.executable, "-m", "cr_opt.lots", "-n", str(n), "--seed", str(seed), "--cars", cars,
+                    "-o", str(folder)], check=True, stdout=subprocess.DEVNULL)
     index = json.loads((folder / "index.json").read_text())
     return [folder / e["file"] for e in index["lots"]]
 
