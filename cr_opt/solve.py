@@ -551,14 +551,14 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
     warm = None
     status, out = "not run", None
     refits = config.halfplane_refits if config.static_form == "halfplane_fixed" else 0
-    clean_out = None  # a converged round with a clean exact check, when a re-fit round follows it
+    clean_out, clean_status = None, ""  # a converged round with a clean exact check, when a re-fit round follows
     checks = 0
 
-    def keep_clean() -> tuple[bool, str, tuple]:
-        say(f"stage joint: the re-fitted round ended {status}; keeping the clean round before it")
+    def keep_clean(why: str) -> tuple[bool, str, tuple]:
+        say(f"stage joint: the re-fitted round {why}; keeping the clean round before it")
         if on_converged is not None:
             on_converged(*clean_out)
-        return True, "Solve_Succeeded", clean_out
+        return True, clean_status, clean_out
 
     for rnd in itertools.count():
         run.check("joint")
@@ -573,7 +573,7 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
-            return keep_clean() if clean_out is not None else (False, status, out)
+            return keep_clean(f"ended {status}") if clean_out is not None else (False, status, out)
         Ts = step_times_of(sol)  # one, or one per grid step
         out = (Z, U, Ts)
         if on_converged is not None:
@@ -585,7 +585,7 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         if clean and refits > 0:
             # fixed half-plane directions restrict the cars: solve again with this solution's own directions
             refits -= 1
-            clean_out = out
+            clean_out, clean_status = out, status
             say("stage joint: clean; solving again with the half-plane directions of this solution")
             init = JointInit(Z, U, static_duals, pair_duals_from(sol, pair_pts), Ts, clear=Zc)
             warm = sol
@@ -593,7 +593,7 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         if clean:
             return True, status, out  # clean, or the check is off
         if clean_out is not None:
-            return keep_clean()
+            return keep_clean("is not clean by the exact check")
         if checks == config.active_set_rounds:
             say("stage joint: violations left after the last round (active_set_rounds)")
             return False, "violations left", out
