@@ -141,6 +141,10 @@ class OptConfig:
     # m: with half-plane blocks the joint stage also takes every obstacle this near a car's warm start (None:
     # obstacle_margin only). Off: 1.5 m made parking_4v and lot_s34_005 slower, lot_s34_000 no faster
     halfplane_margin: float | None = None
+    # element units: OBCA blocks at consecutive points this close share one separating direction, which keeps
+    # the clearance between them (None: every point alone, whose fit is exact where the body is clear; on the
+    # tuning lots that made parking_4v 1.3x slower and lot_s34_000 run out of time, 1707 joint iterations)
+    interval_gap: float | None = 0.6
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
@@ -204,6 +208,7 @@ class OptConfig:
         pos_num("pair_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_margin", allow_zero=True, allow_none=True)
         pos_num("obstacle_corridor", allow_zero=True, allow_none=True)
+        pos_num("interval_gap", allow_zero=True, allow_none=True)
         pos_num("time_limit", allow_none=True)
         pos_num("halfplane_corners", allow_none=True)
         pos_int("halfplane_refits", 0)

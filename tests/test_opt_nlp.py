@@ -152,6 +152,29 @@ def test_an_isolated_solve_deaf_to_signals_is_killed_just_after_the_time_limit(m
     np.testing.assert_array_equal(sol.values["a"].ravel(), -1.0)  # the warm start is what it keeps
 
 
+def test_the_stop_the_parent_forwards_at_its_deadline_stays_a_timeout(monkeypatch):
+    """At the deadline the parent sends the child SIGTERM; a child that hears that before its own alarm
+    reports the signal, and the solve read "interrupted:joint" on a generated lot although nobody had
+    signalled it. The stop is the parent's own: the budget's reason stays the timeout."""
+    import signal
+    import time
+
+    from cr_opt.budget import Budget
+
+    def deaf_to_its_alarm(self):  # its own SIGALRM blocked: only the parent's SIGTERM can stop it
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+        while True:
+            time.sleep(0.01)
+
+    budget = Budget(1.0)
+    with nlp_mod.use_budget(budget):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0))
+    monkeypatch.setattr(nlp_mod.Problem, "_run", deaf_to_its_alarm)
+    sol = prob.solve()
+    assert sol.status == nlp_mod.STOPPED and not sol.killed
+    assert budget.interrupted is None and budget.reason == "timeout"
+
+
 def test_an_isolated_solve_that_hears_signals_stops_at_the_limit_and_its_errors_stay_errors(monkeypatch):
     """A child that hears signals stops itself at the deadline, well before it would be killed; an error
     inside the child's solve is an error status, not a stop."""

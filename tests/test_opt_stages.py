@@ -177,6 +177,38 @@ def test_pair_selection_and_joint_duals():
 def test_intervals_join_close_points_only():
     a, b, single = intervals([0.0, 0.3, 0.5, 2.0, 2.4, 5.0])
     assert (a, b, single) == ([0, 1, 3], [1, 2, 4], [5])
+    assert intervals([0.0, 0.3, 0.5, 2.0], max_gap=None) == ([], [], [0, 1, 2, 3])  # interval_gap: null
+
+
+def test_single_point_duals_reach_the_exact_distance(backout):
+    """Without intervals (``interval_gap: null``) each point has its own direction, so the H-OBCA fit is the
+    exact distance wherever the body is clear: a clear trajectory is a feasible start. With the shared
+    directions of intervals the bound can fall far below it where the closest feature changes (a generated
+    lot: 0.15 m short at points 0.06 m clear, and the joint stage ended Infeasible_Problem_Detected)."""
+    s, g, sol = backout
+    Z = sol.values["c0Z"]
+    cfg = OptConfig(degree=CFG.degree, elements_per_step=CFG.elements_per_step, interval_gap=None)
+    pts = static_selection(s.scenario, Z, cfg.degree, 1.0)
+    ws = build_static_dual_ws(s.scenario, Z, pts, cfg).solve()
+    assert ws.success
+    duals = static_duals_from(ws, "", pts)
+    P = body_vertices(s.scenario.vehicle, *Z[:3])
+    x0, x1, y0, y1 = s.scenario.vehicle.body_box()
+    gv = np.array([x1, y1, -x0, -y0])
+    cols = {ukey(u): c for c, u in enumerate(column_u((Z.shape[1] - 1) // cfg.degree, cfg.degree))}
+    checked = 0
+    for (m, tag), us in pts.items():
+        vals = duals.vals[(m, tag)]
+        assert set(vals) == {"lamS", "muS"}  # single points only
+        A, b = hrep_from_vertices(np.asarray(s.scenario.obstacles[m], float))
+        for q, u in enumerate(us):
+            c = cols[ukey(u)]
+            exact = exact_distance(P[c], np.asarray(s.scenario.obstacles[m], float))
+            bound = (A @ Z[:2, c] - b) @ vals["lamS"][:, q] - gv @ vals["muS"][:, q]
+            if exact > 0:
+                assert exact - 1e-2 <= bound <= exact + 1e-3, (m, u, exact, bound)
+                checked += 1
+    assert checked > 10
 
 
 def test_pair_extent_follows_stay_and_leave():

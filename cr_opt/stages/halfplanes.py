@@ -33,7 +33,7 @@ from cr_opt.geometry import body_corners, separating_normals
 from cr_opt.geometry import body_polygons as body_vertices
 from cr_opt.scenario import Scenario
 from cr_opt.stages.nlp import INF, NLP
-from cr_opt.stages.obca import Points, block_name, intervals
+from cr_opt.stages.obca import MAX_GAP, Points, block_name, intervals
 
 SWEEP = 9  # directions tried between the two ends' own ones, for an interval's shared direction
 SUPPORT_TOL = 1e-6  # m: obstacle vertices this close to the farthest along a direction support it too
@@ -92,7 +92,8 @@ def support_cone(W: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, float, float
 
 
 def halfplane_rows(scenario: Scenario, Z: np.ndarray, points: Points, degree: int, turn: bool = True,
-                   corner_window: float | None = None, clear: np.ndarray | None = None) -> Halfplanes:
+                   corner_window: float | None = None, clear: np.ndarray | None = None,
+                   max_gap: float | None = MAX_GAP) -> Halfplanes:
     """The half-plane rows of every static block, from the (numeric) trajectory Z. Where Z's body is inside
     the obstacle the direction comes from ``clear`` (a trajectory clear of it there), if given: from inside,
     the shortest way out may lead through the obstacle to its far side. With ``corner_window`` a term keeps
@@ -111,7 +112,7 @@ def halfplane_rows(scenario: Scenario, Z: np.ndarray, points: Points, degree: in
             if inside.any():
                 zc = np.asarray(states_at(ca.DM(clear), [u for u, b in zip(us, inside, strict=True) if b], degree))
                 own[inside] = separating_normals(body_vertices(scenario.vehicle, zc[0], zc[1], zc[2]), W[None])
-        ia, ib, single = intervals(list(us))
+        ia, ib, single = intervals(list(us), max_gap)
         ends = [(k,) for k in single] + list(zip(ia, ib, strict=True))
         dirs = [own[k] for k in single]
         if ia:

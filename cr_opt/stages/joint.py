@@ -144,13 +144,15 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
             add_static_halfplanes(nlp, f"c{i}", at, scenario, static_points[i], config.d_min + config.clearance_margin,
                                   halfplane_rows(scenario, init.Z[i], static_points[i], config.degree,
                                                  config.static_form == "halfplane", config.halfplane_corners,
-                                                 None if init.clear is None else init.clear.get(i)))
+                                                 None if init.clear is None else init.clear.get(i),
+                                                 config.interval_gap))
         else:
             add_static_obca(nlp, f"c{i}", at, scenario, static_points[i], config.d_min + config.clearance_margin,
-                            init.static.get(i), config.dual_reg, config.dual_norm_min, config.soft_joint)
+                            init.static.get(i), config.dual_reg, config.dual_norm_min, config.soft_joint,
+                            config.interval_gap)
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
                   config.d_min + config.clearance_margin, init.pairs, config.dual_reg, config.dual_norm_min,
-                  config.soft_joint)
+                  config.soft_joint, config.interval_gap)
     prob = nlp.build(config, warm=warm is not None or bool(multipliers))
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])

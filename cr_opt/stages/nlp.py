@@ -367,7 +367,9 @@ class Problem:
                 else RuntimeError(f"the solver process's answer is incomplete ({e})") from None
         if kind == "raised":
             message, signal_name = out
-            if signal_name and not budget.interrupted:  # a signal only the child got stops the parent too
+            # a signal only the child got stops the parent too; not the SIGTERM this parent forwarded itself
+            # (at its deadline: that stop stays a timeout)
+            if signal_name and not budget.interrupted and forwarded is None:
                 budget.interrupt(signal_name)
             raise SolverInterrupt(message) if budget.reason else RuntimeError(message)
         return out

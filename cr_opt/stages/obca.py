@@ -220,15 +220,15 @@ StaticDuals = Duals
 PairDuals = Duals
 
 
-def intervals(us: list[float]) -> tuple[list[int], list[int], list[int]]:
+def intervals(us: list[float], max_gap: float | None = MAX_GAP) -> tuple[list[int], list[int], list[int]]:
     """(a, b, singles): consecutive point indices joined by an interval (gap <= MAX_GAP), and the points in
     no interval.
 
     On an interval both ends share one separating direction. The clearance along a fixed direction has no
     sharp minimum between the ends (only the max of the per-point bounds has: where the closest features
     swap, the distance is V-shaped, and a solver slides that V between any set of points), so the interval
-    form keeps the clearance between the points too."""
-    a = [k for k in range(len(us) - 1) if us[k + 1] - us[k] <= MAX_GAP]
+    form keeps the clearance between the points too. ``max_gap`` None: no intervals, every point alone."""
+    a = [] if max_gap is None else [k for k in range(len(us) - 1) if us[k + 1] - us[k] <= max_gap]
     b = [k + 1 for k in a]
     inside = set(a) | set(b)
     return a, b, [k for k in range(len(us)) if k not in inside]
@@ -251,7 +251,8 @@ def _dual_var(nlp: NLP, name: str, rows: int, cols: int, init, reg: float):
 
 
 def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Points, d_min: float | None,
-                    init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0) -> list:
+                    init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0,
+                    max_gap: float | None = MAX_GAP) -> list:
     """Static OBCA blocks; ``at(us)`` gives the car's states (symbolic or numeric) at element coordinates.
     Intervals share lambda (hence the separating direction A' lambda) between their two ends, each end has
     its own mu. With ``d_min`` None the distance bounds are returned (for the warm start's objective)
@@ -263,7 +264,7 @@ def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Point
             continue
         A, b = obstacle_hreps(scenario)[key[0]]
         nm = f"{prefix}obs{block_name(key)}"
-        ia, ib, single = intervals(list(us))
+        ia, ib, single = intervals(list(us), max_gap)
         poses = at(us)[:3, :]
         parts = []
         if ia:
@@ -331,7 +332,7 @@ def build_static_dual_ws(scenario: Scenario, Z: np.ndarray, points: Points, conf
     nlp = NLP("hobca_dual")
     Zd = ca.DM(Z)
     dists = add_static_obca(nlp, "", lambda us: states_at(Zd, us, config.degree), scenario, points, None,
-                            norm_min=config.dual_norm_min)
+                            norm_min=config.dual_norm_min, max_gap=config.interval_gap)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)
 
@@ -343,7 +344,8 @@ PairKey = tuple[int, int, int]  # (i, j, tag), i < j
 
 
 def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: float | None,
-                  init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0) -> list:
+                  init: Duals | None = None, reg: float = 0.0, norm_min: float = 0.0, soft: float = 0.0,
+                  max_gap: float | None = MAX_GAP) -> list:
     """Car-car blocks. ``pose_at(i, us)`` gives car i's states at element coordinates us (symbolic or
     numeric), held at its final state after its horizon. Intervals share the hyperplane direction s between
     their two ends, each end has its own lambda_ij, lambda_ji."""
@@ -355,7 +357,7 @@ def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: 
             continue
         i, j = pk[0], pk[1]
         key = f"p{block_name(pk)}"
-        ia, ib, single = intervals(list(us))
+        ia, ib, single = intervals(list(us), max_gap)
         zi, zj = pose_at(i, us)[:3, :], pose_at(j, us)[:3, :]
         parts = []
         if ia:
@@ -383,6 +385,6 @@ def build_pair_dual_ws(scenario: Scenario, Zs: dict[int, np.ndarray], points: Po
     nlp = NLP("joint_dual")
     Zd = {i: ca.DM(Z) for i, Z in Zs.items()}
     dists = add_pair_obca(nlp, lambda i, us: states_at(Zd[i], us, config.degree), points, scenario, None,
-                          norm_min=config.dual_norm_min)
+                          norm_min=config.dual_norm_min, max_gap=config.interval_gap)
     nlp.minimize(-ca.sum1(ca.vertcat(*dists)) if dists else 0)
     return nlp.build(config)

@@ -81,7 +81,7 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
     d = config.d_min + config.clearance_margin
     add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points, d, duals,
-                    config.dual_reg, config.dual_norm_min, config.soft_obca)
+                    config.dual_reg, config.dual_norm_min, config.soft_obca, config.interval_gap)
     if others:
         fixed = {j: ca.DM(Z) for j, Z in others.items()}
 
@@ -89,7 +89,7 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
             return states_at(car.Z if j == guide.id else fixed[j], us, config.degree)
 
         add_pair_obca(nlp, pose_at, pair_points or {}, scenario, d, pair_duals, config.dual_reg, config.dual_norm_min,
-                      pair_soft)
+                      pair_soft, config.interval_gap)
     prob = nlp.build(config)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, U0)

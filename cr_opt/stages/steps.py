@@ -74,7 +74,8 @@ def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, o
         ws = build_static_dual_ws(scenario, Z0, pts, cfg).solve() if any(pts.values()) else None
         init = static_duals_from(ws, "", pts) if ws is not None and ws.success else None
         add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, cfg.degree), scenario, pts,
-                        cfg.d_min + cfg.clearance_margin, init, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT)
+                        cfg.d_min + cfg.clearance_margin, init, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT,
+                        cfg.interval_gap)
     prob = nlp.build(cfg)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, guess_inputs(Z0, cfg, h))
