@@ -142,8 +142,9 @@ class OptConfig:
     # obstacle_margin only). Off: 1.5 m made parking_4v and lot_s34_005 slower, lot_s34_000 no faster
     halfplane_margin: float | None = None
     # element units: OBCA blocks at consecutive points this close share one separating direction, which keeps
-    # the clearance between them (None: every point alone, whose fit is exact where the body is clear; on the
-    # tuning lots that made parking_4v 1.3x slower and lot_s34_000 run out of time, 1707 joint iterations)
+    # the clearance between them (None: every point alone, whose fit is exact where the body is clear; it solved
+    # a tuning lot that times out with intervals, but made parking_4v 1.3x slower and solved 6 of 8 fresh lots
+    # against 8 of 8: README, "Shared-direction intervals")
     interval_gap: float | None = 0.6
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05

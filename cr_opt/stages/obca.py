@@ -221,7 +221,7 @@ PairDuals = Duals
 
 
 def intervals(us: list[float], max_gap: float | None = MAX_GAP) -> tuple[list[int], list[int], list[int]]:
-    """(a, b, singles): consecutive point indices joined by an interval (gap <= MAX_GAP), and the points in
+    """(a, b, singles): consecutive point indices joined by an interval (gap <= max_gap), and the points in
     no interval.
 
     On an interval both ends share one separating direction. The clearance along a fixed direction has no
