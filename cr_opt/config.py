@@ -146,6 +146,9 @@ class OptConfig:
     # a tuning lot that times out with intervals, but made parking_4v 1.3x slower and solved 6 of 8 fresh lots
     # against 8 of 8: README, "Shared-direction intervals")
     interval_gap: float | None = 0.6
+    # before each OBCA problem, an interval whose ends no shared direction clears at the warm start (each end
+    # alone clear) becomes single points, for good (``cr_opt.stages.splits``)
+    interval_split: bool = False
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05
     time_limit: float | None = 300.0  # s for the whole solve (None: none); at the limit it stops and keeps its best
@@ -249,6 +252,7 @@ class OptConfig:
         flag("obca_retry")
         flag("sequential")
         flag("joint_retry")
+        flag("interval_split")
         pos_num("step_check", allow_zero=True, allow_none=True)
 
     @classmethod

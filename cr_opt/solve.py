@@ -63,6 +63,7 @@ from cr_opt.stages.obca import (
     static_selection,
 )
 from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
+from cr_opt.stages.splits import changed_blocks, split_points, unclear_intervals
 from cr_opt.stages.steps import check_steps, stitch
 from cr_opt.stages.windows import put_columns, window_columns, window_guides, window_plan, window_points
 from cr_opt.strategies import Strategies
@@ -388,6 +389,9 @@ def _stages(run: _Run) -> bool:
             # the points stay for the car's retries, which start from start_path: their duals there too
             # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
             static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
+            changed = _split_unclear(run, i, Z, static_pts)
+            duals = _refit(run, duals, changed, Z, i, static_pts[i])
+            static_duals[i] = _refit(run, static_duals[i], changed, start_path(i), i, static_pts[i])
             free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, **clock_extra(i, sol, cfg))
@@ -564,6 +568,10 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         run.check("joint")
         # round 0 may start from each car's single-car multipliers (its OBCA solve)
         mult = [sols[i] for i in ids if i in sols] if rnd == 0 and config.joint_multipliers else None
+        for i in ids:
+            changed = _split_unclear(run, i, init.Z[i], static_pts)
+            if obca and changed:
+                init.static[i] = _refit(run, init.static.get(i), changed, init.Z[i], i, static_pts[i])
         prob = build_joint(scenario, guides, config, static_pts, pair_pts, init, warm, mult)
         sol = prob.solve()
         status = sol.status
@@ -644,6 +652,8 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
         if pts:
             run.check("seq")
             duals = _pair_ws(run, Z, pts, name="seq_dual")
+            changed = _split_unclear(run, i, Z[i], static_pts)
+            static_duals[i] = _refit(run, static_duals[i], changed, Z[i], i, static_pts[i])
             sol = _clear(build_obca(scenario, guides[i], cfg, Z[i], U[i], static_pts[i], static_duals[i],
                                     others={j: Z[j] for j in done}, pair_points=pts, pair_duals=duals,
                                     pair_soft=SEQ_SOFT, step_times=Ts).solve(), config)
@@ -826,6 +836,34 @@ def _static_ws(run: _Run, Z, points, i) -> StaticDuals | None:
     sol = build_static_dual_ws(run.scenario, Z, points, run.config).solve()
     run.record("hobca_dual", sol, i)
     return static_duals_from(sol, "", points)
+
+
+def _split_unclear(run: _Run, i: int, Z: np.ndarray, static_pts: dict) -> Points:
+    """``interval_split``: car i's intervals that no shared direction clears at its warm start Z (each end
+    clear) become single points, in ``static_pts[i]``; returns the blocks that changed."""
+    config = run.config
+    if not config.interval_split or config.interval_gap is None:
+        return {}
+    moved = unclear_intervals(run.scenario, Z, static_pts[i], config.degree, config.d_min + config.clearance_margin,
+                              config.interval_gap)
+    if not moved:
+        return {}
+    new = split_points(static_pts[i], moved)
+    changed = changed_blocks(static_pts[i], new)
+    static_pts[i] = new
+    run.say(f"car {i}: {sum(map(len, moved.values()))} interval ends that no shared direction clears at the start "
+            f"become single points")
+    return changed
+
+
+def _refit(run: _Run, duals: StaticDuals | None, changed: Points, Z: np.ndarray, i: int,
+           points: Points) -> StaticDuals | None:
+    """``duals`` of the blocks ``points`` with the ``changed`` blocks' fitted again at Z."""
+    if not changed or duals is None:
+        return duals if not changed else _static_ws(run, Z, changed, i)
+    keep = [k for k in duals.points if k in points and k not in changed]
+    kept = type(duals)({k: duals.points[k] for k in keep}, {k: duals.vals[k] for k in keep if k in duals.vals})
+    return _join(kept, _static_ws(run, Z, changed, i))
 
 
 def _pair_ws(run: _Run, Z, points, name: str = "joint_dual") -> PairDuals | None:

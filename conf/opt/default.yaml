@@ -44,6 +44,7 @@ halfplane_corners: null   # m, half-plane terms keep only the body corners this 
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
 halfplane_margin: null    # m, half-plane blocks: the joint stage also takes every obstacle this near a warm start (null = obstacle_margin only)
 interval_gap: 0.6         # element units: blocks at consecutive points this close share one direction (null: every point alone)
+interval_split: false     # an interval no shared direction clears at a warm start (its ends clear) becomes single points
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best

@@ -33,7 +33,7 @@ from cr_opt.geometry import body_corners, separating_normals
 from cr_opt.geometry import body_polygons as body_vertices
 from cr_opt.scenario import Scenario
 from cr_opt.stages.nlp import INF, NLP
-from cr_opt.stages.obca import MAX_GAP, Points, block_name, intervals
+from cr_opt.stages.obca import MAX_GAP, Points, block_gap, block_name, intervals
 
 SWEEP = 9  # directions tried between the two ends' own ones, for an interval's shared direction
 SUPPORT_TOL = 1e-6  # m: obstacle vertices this close to the farthest along a direction support it too
@@ -55,18 +55,18 @@ class Rows:
 Halfplanes = dict  # block key -> Rows
 
 
-def _gaps(P: np.ndarray, n: np.ndarray, W: np.ndarray) -> np.ndarray:
+def gaps_along(P: np.ndarray, n: np.ndarray, W: np.ndarray) -> np.ndarray:
     """Gap of bodies P (r, 4, 2) to the obstacle W (v, 2) along directions n (r, k, 2): (r, k)."""
     return np.einsum("rkd,rjd->rkj", n, P).min(-1) - np.einsum("rkd,jd->rkj", n, W).max(-1)
 
 
-def _shared(Pa: np.ndarray, Pb: np.ndarray, na: np.ndarray, nb: np.ndarray, W: np.ndarray) -> np.ndarray:
+def shared_direction(Pa: np.ndarray, Pb: np.ndarray, na: np.ndarray, nb: np.ndarray, W: np.ndarray) -> np.ndarray:
     """For each interval, the direction between the two ends' own that clears both end bodies best: (r, 2)."""
     aa, ab = np.arctan2(na[:, 1], na[:, 0]), np.arctan2(nb[:, 1], nb[:, 0])
     diff = (ab - aa + np.pi) % (2 * np.pi) - np.pi
     ang = aa[:, None] + diff[:, None] * np.linspace(0.0, 1.0, SWEEP)[None]
     C = np.stack([np.cos(ang), np.sin(ang)], -1)  # (r, SWEEP, 2)
-    g = np.minimum(_gaps(Pa, C, W), _gaps(Pb, C, W))
+    g = np.minimum(gaps_along(Pa, C, W), gaps_along(Pb, C, W))
     return C[np.arange(len(C)), np.argmax(g, axis=1)]
 
 
@@ -112,11 +112,11 @@ def halfplane_rows(scenario: Scenario, Z: np.ndarray, points: Points, degree: in
             if inside.any():
                 zc = np.asarray(states_at(ca.DM(clear), [u for u, b in zip(us, inside, strict=True) if b], degree))
                 own[inside] = separating_normals(body_vertices(scenario.vehicle, zc[0], zc[1], zc[2]), W[None])
-        ia, ib, single = intervals(list(us), max_gap)
+        ia, ib, single = intervals(list(us), block_gap(key, max_gap))
         ends = [(k,) for k in single] + list(zip(ia, ib, strict=True))
         dirs = [own[k] for k in single]
         if ia:
-            dirs += list(_shared(P[ia], P[ib], own[ia], own[ib], W))
+            dirs += list(shared_direction(P[ia], P[ib], own[ia], own[ib], W))
         theta, lo, hi, t_row, t_pt, t_v, t_c = [], [], [], [], [], [], []
         for r, (pts, n) in enumerate(zip(ends, dirs, strict=True)):
             sup, a, b = support_cone(W, n)

@@ -206,6 +206,12 @@ def corridor_selection(scenario: Scenario, nominal: np.ndarray, N: int, degree: 
 
 
 MAX_GAP = 0.6  # element units: consecutive block points closer than this are joined by an interval
+SOLO = "solo"  # the last item of a block key whose points take no intervals (``cr_opt.stages.splits``)
+
+
+def block_gap(key, max_gap: float | None) -> float | None:
+    """The interval gap of one block: ``max_gap``, or None (every point alone) for a solo block."""
+    return None if key[-1] == SOLO else max_gap
 
 
 @dataclass
@@ -264,7 +270,7 @@ def add_static_obca(nlp: NLP, prefix: str, at, scenario: Scenario, points: Point
             continue
         A, b = obstacle_hreps(scenario)[key[0]]
         nm = f"{prefix}obs{block_name(key)}"
-        ia, ib, single = intervals(list(us), max_gap)
+        ia, ib, single = intervals(list(us), block_gap(key, max_gap))
         poses = at(us)[:3, :]
         parts = []
         if ia:
@@ -357,7 +363,7 @@ def add_pair_obca(nlp: NLP, pose_at, points: Points, scenario: Scenario, d_min: 
             continue
         i, j = pk[0], pk[1]
         key = f"p{block_name(pk)}"
-        ia, ib, single = intervals(list(us), max_gap)
+        ia, ib, single = intervals(list(us), block_gap(pk, max_gap))
         zi, zj = pose_at(i, us)[:3, :], pose_at(j, us)[:3, :]
         parts = []
         if ia:
