@@ -146,8 +146,8 @@ class OptConfig:
     # a tuning lot that times out with intervals, but made parking_4v 1.3x slower and solved 6 of 8 fresh lots
     # against 8 of 8: README, "Shared-direction intervals")
     interval_gap: float | None = 0.6
-    # before each OBCA problem, an interval whose ends no shared direction clears at the warm start (each end
-    # alone clear) becomes single points, for good (``cr_opt.stages.splits``)
+    # before each OBCA problem that starts from a converged solution, an interval whose ends are clear but that
+    # no shared direction clears as well becomes single points, for good (``cr_opt.stages.splits``; README)
     interval_split: bool = False
     dense_check_points: int = 10  # samples per finite element of the exact check (and at least every dt/2)
     dt: float = 0.05

@@ -70,6 +70,15 @@ def test_the_corner_interval_is_split_and_the_face_interval_kept(corner):
     assert again == {(0, 0, SOLO): list(us)}
 
 
+def test_an_interval_with_an_end_inside_the_obstacle_stays(corner):
+    """A start through the wall (the guided path): the shared direction is what keeps the clearance between
+    the points once the solver pushes the body out, so the interval stays."""
+    sc, Z, pts, _ = corner
+    Z = Z.copy()
+    Z[:3, 1] = _placed(sc.vehicle, np.pi / 2, min_x=-0.2, max_y=-0.3)  # 0.2 m into the right face
+    assert unclear_intervals(sc, Z, pts, CFG.degree, BOUND, CFG.interval_gap) == {}
+
+
 def test_after_the_split_the_dual_fit_reads_the_clear_start_as_clear(corner):
     """The H-OBCA fit (the duals' best distance bound) at the corner poses: far below d_min with the
     shared direction, so the start is infeasible; the exact 0.1 m once each pose has its own."""

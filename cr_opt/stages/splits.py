@@ -21,15 +21,16 @@ from cr_opt.scenario import Scenario
 from cr_opt.stages.halfplanes import gaps_along, shared_direction
 from cr_opt.stages.obca import SOLO, Points, block_gap, intervals, ukey
 
-SPLIT_TOL = 0.02  # m: an interval is split where its best shared direction falls this far short of the bound
+SPLIT_TOL = 0.02  # m: an interval is split where its best shared direction falls this far short of its ends
 
 
 def unclear_intervals(scenario: Scenario, Z: np.ndarray, points: Points, degree: int, bound: float,
                       max_gap: float | None, tol: float = SPLIT_TOL) -> Points:
-    """Block key -> the points of its intervals whose ends each clear ``bound`` at the trajectory Z but no
-    shared direction clears both by ``bound - tol``: the intervals that read a clear start as infeasible.
-    An interval with an end inside (a guided start through a wall) stays: there the shared direction is
-    what keeps the body clear between its points once the solver pushes it out."""
+    """Block key -> the points of its intervals whose ends are both clear of the obstacle at the trajectory
+    Z but that no shared direction clears within ``tol`` of what its ends clear (capped at ``bound``): the
+    intervals that read a (nearly) clear start as infeasible. An interval with an end inside the obstacle
+    stays: there the shared direction is what keeps the body clear between its points once the solver has
+    pushed it out."""
     out: Points = {}
     for key, us in points.items():
         ia, ib, _ = intervals(list(us), block_gap(key, max_gap))
@@ -43,7 +44,7 @@ def unclear_intervals(scenario: Scenario, Z: np.ndarray, points: Points, degree:
         n = shared_direction(P[ia], P[ib], own[ia], own[ib], W)[:, None, :]
         shared = np.minimum(gaps_along(P[ia], n, W), gaps_along(P[ib], n, W))[:, 0]
         ends = np.minimum(exact[ia], exact[ib])
-        bad = (shared < bound - tol) & (ends >= bound)
+        bad = (ends > 0) & (shared < np.minimum(ends, bound) - tol)
         if bad.any():
             out[key] = sorted({ukey(us[k]) for r in np.nonzero(bad)[0] for k in (ia[r], ib[r])})
     return out
