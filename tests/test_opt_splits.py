@@ -110,3 +110,32 @@ def test_after_the_split_the_dual_fit_reads_the_clear_start_as_clear(corner):
     assert set(s) == {"lamS", "muS"}
     for q, u in enumerate(corner_us):
         assert bound_at(s, "lamS", "muS", q, u) == pytest.approx(0.1, abs=1e-3)
+
+
+def test_the_solve_splits_a_cars_blocks_and_fits_their_duals_again(corner):
+    """The glue in ``cr_opt.solve``: with ``interval_split`` the car's point set is split in place, and the
+    duals keep the blocks that did not change and get a new fit for those that did."""
+    from types import SimpleNamespace
+
+    from cr_opt.solve import _refit, _split_unclear
+
+    sc, Z, pts, _ = corner
+    said = []
+    run = SimpleNamespace(scenario=sc, config=replace(CFG, interval_split=True), say=said.append,
+                          check=lambda stage: None, record=lambda *a, **k: None)
+    other = {(1, 0): [0.0]}  # a block of another obstacle, untouched
+    sc2 = replace(sc, obstacles=(SQUARE, ((5.0, 5.0), (6.0, 5.0), (6.0, 6.0), (5.0, 6.0))))
+    run.scenario = sc2
+    static_pts = {0: {**pts, **other}}
+    ws = build_static_dual_ws(sc2, Z, static_pts[0], CFG).solve()
+    duals = static_duals_from(ws, "", static_pts[0])
+    changed = _split_unclear(run, 0, Z, static_pts)
+    assert set(changed) == {(0, 0), (0, 0, SOLO)} and said and "2 interval ends" in said[0]
+    assert set(static_pts[0]) == {(0, 0), (0, 0, SOLO), (1, 0)}
+    new = _refit(run, duals, changed, Z, 0, static_pts[0])
+    assert set(new.points) == set(static_pts[0])
+    assert new.vals[(1, 0)] is duals.vals[(1, 0)]  # kept as it was
+    assert set(new.vals[(0, 0, SOLO)]) == {"lamS", "muS"} and set(new.vals[(0, 0)]) == {"lamI", "muA", "muB"}
+    # off: nothing changes
+    run.config = CFG
+    assert _split_unclear(run, 0, Z, {0: {**pts}}) == {}
