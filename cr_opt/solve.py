@@ -859,11 +859,14 @@ def _split_unclear(run: _Run, i: int, Z: np.ndarray, static_pts: dict) -> Points
 def _refit(run: _Run, duals: StaticDuals | None, changed: Points, Z: np.ndarray, i: int,
            points: Points) -> StaticDuals | None:
     """``duals`` of the blocks ``points`` with the ``changed`` blocks' fitted again at Z."""
-    if not changed or duals is None:
-        return duals if not changed else _static_ws(run, Z, changed, i)
+    if not changed:
+        return duals
+    fresh = _static_ws(run, Z, changed, i)
+    if duals is None:
+        return fresh
     keep = [k for k in duals.points if k in points and k not in changed]
     kept = type(duals)({k: duals.points[k] for k in keep}, {k: duals.vals[k] for k in keep if k in duals.vals})
-    return _join(kept, _static_ws(run, Z, changed, i))
+    return _join(kept, fresh)
 
 
 def _pair_ws(run: _Run, Z, points, name: str = "joint_dual") -> PairDuals | None:
