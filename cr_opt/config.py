@@ -47,7 +47,8 @@ class OptConfig:
     stage fails (the obstacles leave too little room for the step time) is retried the same way with the
     longer factors it has not tried (``obca_retry``), from its guided path driven slower; once the step check
     has found each of its steps drivable alone, from those steps' solutions instead, and last at the
-    slowest step time ``Ts_bounds[1]``, at which they were found drivable. The joint stage
+    slowest step time ``Ts_bounds[1]``, at which they were found drivable; with ``step_chain`` (and per-step
+    times) once, from those steps solved one after the other, at that slowest time. The joint stage
     starts from the longest such step time with every car's warm start rescaled to it. ``step_time``
     ``"shared"`` frees that one Ts (the paper); ``"per_step"`` gives each grid step its own time T_k, in
     Ts_bounds and shared by every car at that step, so the cars stay synchronised at the step boundaries as
@@ -107,6 +108,9 @@ class OptConfig:
     active_set: bool = True
     joint_multipliers: bool = False  # start the joint stage from the OBCA stages' multipliers too
     obca_retry: bool = True  # retry a car whose OBCA stage fails with the guided_retry steps it has not tried
+    # once the step check found every step drivable alone: solve the steps one after the other, each from where
+    # the one before ended, with hard distance bounds, and start the car's retries there (stages.steps.chain)
+    step_chain: bool = True
     dual_reg: float = 0.0  # weight of ||duals||^2 in the OCP objectives (unique OBCA duals)
     soft_obca: float = 0.0  # > 0: the single-car OBCA stages' distance bounds are elastic, with this penalty
     soft_joint: float = 0.0  # > 0: the joint stage's distance bounds are elastic, with this penalty
@@ -250,6 +254,7 @@ class OptConfig:
         flag("active_set")
         flag("joint_multipliers")
         flag("obca_retry")
+        flag("step_chain")
         flag("sequential")
         flag("joint_retry")
         flag("interval_split")

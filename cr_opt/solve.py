@@ -2,7 +2,8 @@
 
 1 Bezier guess, 2 strategy-guided OCP (per car, Ts = Ts_bar, longer steps where it fails), 3 H-OBCA
 duals, 4 OBCA OCP (per car; a car that fails has its steps checked alone: a step no body can drive stops
-the solve, named, and otherwise its retries start from those steps' solutions, stitched), 5 car-car
+the solve, named, and otherwise its retries start from those steps' solutions, chained one after the
+other, or else stitched), 5 car-car
 duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
 shared by the cars (re-solved while the exact check finds violations; with ``joint_window`` set, a
 horizon longer than ``joint_window + joint_overlap`` grid steps is solved a window of steps at a time,
@@ -64,7 +65,7 @@ from cr_opt.stages.obca import (
 )
 from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
 from cr_opt.stages.splits import changed_blocks, split_points, unclear_intervals
-from cr_opt.stages.steps import check_steps, stitch
+from cr_opt.stages.steps import chain, check_steps, stitch
 from cr_opt.stages.windows import put_columns, window_columns, window_guides, window_plan, window_points
 from cr_opt.strategies import Strategies
 
@@ -141,7 +142,8 @@ class _Run:
         self.problems: list[dict] = []
         self.warnings: list[str] = []
         self.blamed: set[tuple[str, int]] = set()  # (stage, car) whose steps were checked
-        self.stitched: dict[int, np.ndarray] = {}  # car -> its OBCA step-check solutions, stitched
+        self.stitched: dict[int, np.ndarray] = {}  # car -> its OBCA step-check solutions, stitched (or chained)
+        self.chained: dict[int, np.ndarray] = {}  # car -> the inputs of its chained steps (stages.steps.chain)
         self.guides: dict[int, CarGuide] = {}
         for v in self.scenario.vehicles:
             try:
@@ -338,7 +340,12 @@ def _stages(run: _Run) -> bool:
         return run.stitched[i] if i in run.stitched else Zg[i]
 
     def obca_problem(i: int, cfg: OptConfig):
-        if i in run.stitched:
+        if i in run.chained and per_step:  # a feasible start: each step at the slowest step time, as chained
+            return build_obca(scenario, guides[i], cfg, run.stitched[i], run.chained[i], static_pts[i],
+                              static_duals[i], step_times=np.full(guides[i].K, config.Ts_bounds[1]), free_steps=True)
+        if i in run.chained:
+            Z0, U0 = retimed(run.stitched[i], run.chained[i], config.Ts_bounds[1] / cfg.Ts_bar)
+        elif i in run.stitched:
             Z0, _ = retimed(run.stitched[i], np.zeros((2, 0)), config.Ts_bounds[1] / cfg.Ts_bar)
             U0 = guess_inputs(Z0, cfg, cfg.Ts_bar / config.elements_per_step)
         else:
@@ -351,11 +358,15 @@ def _stages(run: _Run) -> bool:
         # the retries take the obstacles along the strategy too: a failed solve may have left the warm start's
         # pruned set (on generated lots re-solves after the exact check were then infeasible, 250 s on a lot)
         if i in run.stitched:  # the retries start there: the obstacles near it, and every dual fitted to it
-            say(f"stage obca car {i}: retrying from its steps' own solutions, stitched, up to Ts = "
+            how = "chained" if i in run.chained else "stitched"
+            say(f"stage obca car {i}: retrying from its steps' own solutions, {how}, up to Ts = "
                 f"{config.Ts_bounds[1]:g} s")
             static_pts[i] = merge_points(_static_points(scenario, run.stitched[i], config, STITCH_TAG),
                                          corridor(i, run.stitched[i], STITCH_TAG))
             static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
+            if i in run.chained:  # clear of the obstacles at every point: no interval may read it as a cut
+                changed = _split_unclear(run, i, run.stitched[i], static_pts, always=True)
+                static_duals[i] = _refit(run, static_duals[i], changed, run.stitched[i], i, static_pts[i])
         else:
             add = new_points(static_pts[i], {k[0]: us for k, us in corridor(i, Zg[i], CORRIDOR_TAG).items()},
                              tag=CORRIDOR_TAG)
@@ -369,6 +380,8 @@ def _stages(run: _Run) -> bool:
         if not config.obca_retry:
             return ()
         slowest = config.Ts_bounds[1] / config.Ts_bar
+        if i in run.chained and per_step:  # free step times that start at the slowest: one retry is all
+            return (slowest,)
         return (*config.guided_retry, slowest) if i in run.stitched else config.guided_retry
 
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
@@ -699,6 +712,14 @@ def _blame_steps(run: _Run, cars: list[int], stage: str, obstacles: bool, Z: dic
             Zs = stitch(run.scenario, run.guides[i], verdicts, run.config)
             if Zs is not None:
                 run.stitched[i] = Zs
+                ch = chain(run.scenario, run.guides[i], verdicts, run.config,
+                           on_solve=lambda sol, k, i=i: run.record(f"{stage}_chain", sol, i, step=k)) \
+                    if run.config.step_chain else None
+                if ch is not None:
+                    run.stitched[i], run.chained[i] = ch
+                elif run.config.step_chain:
+                    run.say(f"stage {stage} car {i}: its steps do not chain (one fails from where the last "
+                            f"ended); the retries start from them stitched")
         for v in bad:
             run.problems.append(v.to_dict())
             run.say(f"problem: car {v.car}, step {v.step}: {v.reason}")
@@ -838,11 +859,11 @@ def _static_ws(run: _Run, Z, points, i) -> StaticDuals | None:
     return static_duals_from(sol, "", points)
 
 
-def _split_unclear(run: _Run, i: int, Z: np.ndarray, static_pts: dict) -> Points:
-    """``interval_split``: car i's intervals that no shared direction clears at its warm start Z (each end
-    clear) become single points, in ``static_pts[i]``; returns the blocks that changed."""
+def _split_unclear(run: _Run, i: int, Z: np.ndarray, static_pts: dict, always: bool = False) -> Points:
+    """``interval_split`` (or ``always``): car i's intervals that no shared direction clears at its warm start Z
+    (each end clear) become single points, in ``static_pts[i]``; returns the blocks that changed."""
     config = run.config
-    if not config.interval_split or config.interval_gap is None:
+    if not (config.interval_split or always) or config.interval_gap is None:
         return {}
     moved = unclear_intervals(run.scenario, Z, static_pts[i], config.degree, config.d_min + config.clearance_margin,
                               config.interval_gap)

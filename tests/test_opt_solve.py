@@ -273,7 +273,7 @@ def test_a_car_failing_every_obca_start_is_retried_from_its_checked_steps(monkey
     monkeypatch.setattr(solve_mod, "build_obca", flaky)
     monkeypatch.setattr(solve_mod, "stitch", keep)
     s = load_strategies(DATA / "opt_1v_backout.json")
-    r = solve(s, OptConfig(**CFG))
+    r = solve(s, OptConfig(**CFG, step_chain=False))  # the chain is tested below
     assert [Ts for Ts, _ in seen[:4]] == [3.0, 4.5, 6.0, 10.0]
     assert len(stitched) == 1 and stitched[0] is not None
     for Ts, Z0 in seen[1:4]:  # the stitched path, driven at the retry's step time
@@ -282,6 +282,40 @@ def test_a_car_failing_every_obca_start_is_retried_from_its_checked_steps(monkey
     assert not np.allclose(seen[0][1][:2], stitched[0][:2])  # the first start was the guided path
     obca = [rec for rec in r.stages if rec.name == "obca"]
     assert obca[3].success and obca[3].extra["Ts"] == 10.0
+    assert r.status == "solved" and r.verified
+
+
+def test_with_chained_steps_the_retry_starts_from_them_at_the_slowest_step_times(monkeypatch):
+    # as above, but per grid step: the step check's steps are chained (each from where the last ended), and
+    # the one retry starts from that trajectory with every step time at the slowest, the chain's own
+    import cr_opt.solve as solve_mod
+
+    real_build, real_chain = solve_mod.build_obca, solve_mod.chain
+    seen, chains = [], []
+
+    def flaky(scenario, guide, cfg, Z0, U0, points, duals, **kw):
+        seen.append((Z0.copy(), U0.copy(), kw.get("step_times")))
+        return real_build(scenario, guide, replace(cfg, max_iter=1) if len(seen) == 1 else cfg, Z0, U0, points,
+                          duals, **kw)
+
+    def keep(*a, **k):
+        chains.append(real_chain(*a, **k))
+        return chains[-1]
+
+    monkeypatch.setattr(solve_mod, "build_obca", flaky)
+    monkeypatch.setattr(solve_mod, "chain", keep)
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    r = solve(s, OptConfig(degree=3, elements_per_step=2))
+    assert len(chains) == 1 and chains[0] is not None
+    Zc, Uc = chains[0]
+    obca = [rec for rec in r.stages if rec.name == "obca"]
+    retries = [rec for rec in obca if rec.extra.get("retry")]
+    assert len(retries) == 1 and retries[0].extra["Ts"] == 10.0  # one retry, not one per guided_retry factor
+    Z0, U0, T0 = seen[1]  # the retry
+    np.testing.assert_array_equal(Z0, Zc)
+    np.testing.assert_array_equal(U0, Uc)
+    np.testing.assert_array_equal(T0, np.full(s.horizon(0), 10.0))
+    assert any(rec.name == "obca_chain" for rec in r.stages)
     assert r.status == "solved" and r.verified
 
 

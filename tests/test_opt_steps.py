@@ -104,3 +104,69 @@ def test_a_straight_reverse_down_a_one_cell_lane_is_drivable():
         P = body_polygons(s.scenario.vehicle, v.Z[0], v.Z[1], v.Z[2])
         clear = min(float(polygon_distance(P, np.asarray(o, float)[None]).min()) for o in s.scenario.obstacles)
         assert clear >= cfg.d_min - 1e-3, (step, clear)
+
+
+def test_chain_drives_the_steps_one_after_the_other_clear_of_the_walls():
+    # unlike stitch, whose pieces each start anywhere in their squares, the chain is one trajectory: the
+    # inputs, held per element and integrated from the start, reproduce its states at every element end,
+    # and the body keeps d_min from every wall at dense samples; it ends at rest
+    import numpy as np
+    from opt_helpers import exact_distance
+    from scipy.integrate import solve_ivp
+
+    from cr_opt.collocation import states_at
+    from cr_opt.model import bicycle_np
+    from cr_opt.polytopes import body_vertices
+    from cr_opt.stages.steps import chain
+
+    s = _strategies(REVERSE_STRAIGHT)
+    sc = s.scenario
+    guide = car_guide(sc, s.states[0], 0, CFG)
+    verdicts = _verdicts(REVERSE_STRAIGHT, obstacles=True)
+    seen = []
+    Z, U = chain(sc, guide, verdicts, CFG, on_solve=lambda sol, k: seen.append((k, sol.success)))
+    E, d = CFG.elements_per_step, CFG.degree
+    assert all(ok for _, ok in seen) and [k for k, _ in seen] == sorted(k for k, _ in seen)
+    assert {k for k, _ in seen} == {1, 2}  # each step solved (again where blocks near its solution were added)
+    assert Z.shape == (5, guide.K * E * d + 1) and U.shape == (2, guide.K * E)
+    np.testing.assert_allclose(Z[:, 0], guide.z0, atol=1e-9)
+    np.testing.assert_allclose(Z[3:, -1], 0.0, atol=1e-6)  # at rest at the end
+    h = CFG.Ts_bounds[1] / E
+    z = Z[:, 0].copy()
+    wb = sc.vehicle.wheelbase
+    for j in range(U.shape[1]):
+        z = solve_ivp(lambda t, x, u=U[:, j]: bicycle_np(x, u, wb), (0, h), z, rtol=1e-9, atol=1e-9).y[:, -1]
+        np.testing.assert_allclose(z[:3], Z[:3, (j + 1) * d], atol=2e-3)
+    us = np.linspace(0, U.shape[1], 20 * U.shape[1] + 1)
+    P = np.asarray(states_at(Z, us, d))
+    bodies = body_vertices(sc.vehicle, P[0], P[1], P[2])
+    clear = min(exact_distance(b, np.asarray(o, float)) for b in bodies for o in sc.obstacles)
+    assert clear >= CFG.d_min - 0.01, clear
+
+
+def test_chain_fails_where_a_step_cannot_start_from_where_the_last_ended():
+    from cr_opt.stages.steps import chain
+
+    s = _strategies(REVERSE_DIAGONAL)
+    guide = car_guide(s.scenario, s.states[0], 0, CFG)
+    assert chain(s.scenario, guide, _verdicts(REVERSE_DIAGONAL, obstacles=True), CFG) is None
+
+
+def test_chain_solves_a_step_again_with_the_one_before_where_it_cannot_start_from_its_end():
+    # a back-out with two elements per step: the last step, which must stop in the goal, is infeasible from
+    # where the step before it ended; solved again together with that step, from where it started, it is not
+    from opt_helpers import DATA
+
+    from cr_opt.stages.steps import chain
+    from cr_opt.strategies import load_strategies
+
+    s = load_strategies(DATA / "opt_1v_backout.json")
+    cfg = OptConfig(degree=3, elements_per_step=2)
+    g = car_guide(s.scenario, s.states[0], 0, cfg)
+    verdicts = check_steps(s.scenario, g, s.states[0], cfg, obstacles=True)
+    seen = []
+    out = chain(s.scenario, g, verdicts, cfg, on_solve=lambda sol, k: seen.append((k, sol.success, sol.size[0])))
+    assert out is not None and out[0].shape == (5, g.K * 2 * 3 + 1)
+    last = [(ok, n) for k, ok, n in seen if k == g.K]
+    assert [ok for ok, _ in last][:2] == [False, True]
+    assert last[1][1] > last[0][1]  # the second solve is the longer piece (two steps)

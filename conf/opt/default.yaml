@@ -26,6 +26,7 @@ active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
+step_chain: true          # those retries start from the car's steps solved one after another (hard bounds)
 step_check: 0.25          # m: a step that must cut deeper into an obstacle even alone and slowly is named, the solve stops (null: off)
 dual_reg: 0.0             # weight of ||duals||^2 in the OCP objectives
 dual_norm_min: 0.9        # lower bound on the OBCA dual norms in the OCPs (keeps gradients where bodies overlap)

@@ -30,7 +30,14 @@ from cr_opt.guide import CarGuide, guide_piece
 from cr_opt.scenario import Pose2, Scenario
 from cr_opt.stages.car import add_car
 from cr_opt.stages.nlp import NLP, Problem, Solution
-from cr_opt.stages.obca import add_static_obca, build_static_dual_ws, static_duals_from, static_selection
+from cr_opt.stages.obca import (
+    Points,
+    add_static_obca,
+    build_static_dual_ws,
+    merge_points,
+    static_duals_from,
+    static_selection,
+)
 from cr_opt.stages.single import bezier_states, guess_inputs, prefix
 
 SOFT = 100.0  # elastic penalty of the step problems (per metre of slack)
@@ -57,29 +64,39 @@ def step_guide(guide: CarGuide, k: int) -> CarGuide:
 
 
 def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, obstacles: bool,
-               Z0: np.ndarray | None = None) -> Problem:
+               Z0: np.ndarray | None = None, z0: np.ndarray | None = None, soft: float = SOFT,
+               k1: int | None = None, points: Points | None = None) -> Problem:
     """The OCP of step k -> k + 1 of one car alone at the slowest step time (see the module doc), from
-    ``Z0`` (the step's columns at that step time) or else the Bezier guess."""
+    ``Z0`` (the step's columns at that step time) or else the Bezier guess. ``z0`` (a full state) fixes
+    where the step starts and makes it end at rest, ``k1`` makes it the steps k -> k1 (``chain``); ``soft``
+    0 makes the distance bounds hard; ``points`` are the static blocks (default: those near ``Z0``)."""
     cfg = replace(config, Ts_bar=config.Ts_bounds[1])
-    sub = step_guide(guide, k)
+    sub = step_guide(guide, k) if z0 is None else guide_piece(guide, k, k + 1 if k1 is None else k1, z0=z0)
     nlp = NLP(f"step_{guide.id}_{k + 1}")
     h = cfg.Ts_bar / cfg.elements_per_step
-    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0)
+    car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0 or z0 is not None)
+    if z0 is not None and not sub.ends:  # the next step starts from here: at rest, any step drivable alone can
+        nlp.subject_to(car.Z[3, -1], 0.0, 0.0, name=f"{prefix(guide)}rest")  # (moving, the last one was not)
     if Z0 is None:
         Z0 = bezier_states(scenario, sub, cfg)
     if obstacles and scenario.obstacles:
-        pts = static_selection(scenario, Z0, cfg.degree, max(cfg.obstacle_margin or 0.0, 1.0))
+        pts = piece_points(scenario, Z0, cfg) if points is None else points
         # the duals start fitted to the start path, as in the OBCA stage: from the default duals the distance
         # bounds of a clear path read as deep cuts (a straight reverse 0.35 m from a wall: "3.6 m into it")
         ws = build_static_dual_ws(scenario, Z0, pts, cfg).solve() if any(pts.values()) else None
         init = static_duals_from(ws, "", pts) if ws is not None and ws.success else None
         add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, cfg.degree), scenario, pts,
-                        cfg.d_min + cfg.clearance_margin, init, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), SOFT,
+                        cfg.d_min + cfg.clearance_margin, init, cfg.dual_reg, max(cfg.dual_norm_min, 0.5), soft,
                         cfg.interval_gap)
     prob = nlp.build(cfg)
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, guess_inputs(Z0, cfg, h))
     return prob
+
+
+def piece_points(scenario: Scenario, Z: np.ndarray, config: OptConfig) -> Points:
+    """The static blocks of a step problem: the obstacles within 1 m (or ``obstacle_margin``) of ``Z``."""
+    return static_selection(scenario, Z, config.degree, max(config.obstacle_margin or 0.0, 1.0))
 
 
 def _cells(p: Pose2) -> str:
@@ -162,3 +179,63 @@ def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], con
     for k in moving:
         Z[:, k * span:(k + 1) * span + 1] = by_step[k].Z
     return Z
+
+
+
+MAX_CHAIN_PIECE = 4  # grid steps: the longest piece chain solves at once when a step fails from the last's end
+CHAIN_CHECKS = 3  # solves of a piece, each with the blocks near the last solution added
+
+
+def chain(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], config: OptConfig,
+          on_solve=None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The car's whole trajectory at the slowest step time, its steps solved alone one after the other, each
+    from the state where the one before ended, at rest, and with hard distance bounds; each starts from the
+    step check's solution (the Bezier guess on standing steps). Unlike ``stitch``, the pieces meet and keep
+    clear of the obstacles they were given: a start for the car's OBCA retries that is feasible up to the
+    points the exact check may add. Where a step fails from where the last one ended (seen: the last step,
+    which must stop in the goal, after a step that ended in its squares' far corner), it is solved again
+    together with the steps before it, from where they started, up to ``MAX_CHAIN_PIECE`` steps at once.
+    ``(Z, U)``, or None where even that fails. ``on_solve(sol, step)`` sees each solve (its last step)."""
+    by_step = {v.step - 1: v for v in verdicts}
+    span = config.elements_per_step * config.degree
+    cfg = replace(config, Ts_bar=config.Ts_bounds[1])
+
+    def guess(k: int) -> np.ndarray:  # step k's columns: the step check's solution, or the Bezier guess
+        v = by_step.get(k)
+        return v.Z if v is not None and v.Z is not None else bezier_states(scenario, step_guide(guide, k), cfg)
+
+    pieces: list[tuple[int, np.ndarray, np.ndarray]] = []  # (first step, Z, U), in order; each ends at rest
+    for k in range(guide.K):
+        merged: list[tuple[int, np.ndarray, np.ndarray]] = []  # pieces taken back, to solve again with step k
+        while True:
+            k0 = merged[0][0] if merged else k
+            start = merged[0][1][:, 0] if merged else (pieces[-1][1][:, -1] if pieces else np.asarray(guide.z0, float))
+            Z0 = np.hstack([*[Z[:, :-1] for _, Z, _ in merged], guess(k)])
+            Z0[:, 0] = start
+            pts = piece_points(scenario, Z0, cfg)
+            for _ in range(CHAIN_CHECKS):  # blocks near the solution too: it may leave its start's (seen: 0.5 m
+                sol = build_step(scenario, guide, config, k0, True, Z0, z0=start, soft=0.0, k1=k + 1,
+                                 points=pts).solve()  # into a wall that was not near the start)
+                if on_solve is not None:
+                    on_solve(sol, k + 1)
+                if not sol.success:
+                    break
+                Z0 = sol.values[f"{prefix(guide)}Z"]
+                more = merge_points(pts, piece_points(scenario, Z0, cfg))
+                if more == pts:
+                    break
+                pts = more
+            else:
+                sol.success = False  # still near obstacles it was not given
+            if sol.success:
+                pieces.append((k0, sol.values[f"{prefix(guide)}Z"], sol.values[f"{prefix(guide)}U"]))
+                break
+            if not pieces or k + 1 - pieces[-1][0] > MAX_CHAIN_PIECE:
+                return None
+            merged.insert(0, pieces.pop())
+    if not pieces:
+        return None
+    Z = np.hstack([pieces[0][1], *[p[1][:, 1:] for p in pieces[1:]]])
+    U = np.hstack([p[2] for p in pieces])
+    assert Z.shape[1] == guide.K * span + 1
+    return Z, U
