@@ -75,8 +75,8 @@ def build_step(scenario: Scenario, guide: CarGuide, config: OptConfig, k: int, o
     nlp = NLP(f"step_{guide.id}_{k + 1}")
     h = cfg.Ts_bar / cfg.elements_per_step
     car = add_car(nlp, scenario, sub, cfg, h, prefix(guide), fixed_start=k == 0 or z0 is not None)
-    if z0 is not None and not sub.ends:  # the next step starts from here: at rest, any step drivable alone can
-        nlp.subject_to(car.Z[3, -1], 0.0, 0.0, name=f"{prefix(guide)}rest")  # (moving, the last one was not)
+    if z0 is not None and not sub.ends:  # the next piece starts here; at rest, it can turn the wheels first
+        nlp.subject_to(car.Z[3, -1], 0.0, 0.0, name=f"{prefix(guide)}rest")
     if Z0 is None:
         Z0 = bezier_states(scenario, sub, cfg)
     if obstacles and scenario.obstacles:
@@ -181,7 +181,6 @@ def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], con
     return Z
 
 
-
 MAX_CHAIN_PIECE = 4  # grid steps: the longest piece chain solves at once when a step fails from the last's end
 CHAIN_CHECKS = 3  # solves of a piece, each with the blocks near the last solution added
 
@@ -212,10 +211,12 @@ def chain(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], conf
             start = merged[0][1][:, 0] if merged else (pieces[-1][1][:, -1] if pieces else np.asarray(guide.z0, float))
             Z0 = np.hstack([*[Z[:, :-1] for _, Z, _ in merged], guess(k)])
             Z0[:, 0] = start
+            # the blocks near each solution too: it may leave its start's (seen: 0.5 m into a wall that was not
+            # near the start)
             pts = piece_points(scenario, Z0, cfg)
-            for _ in range(CHAIN_CHECKS):  # blocks near the solution too: it may leave its start's (seen: 0.5 m
+            for _ in range(CHAIN_CHECKS):
                 sol = build_step(scenario, guide, config, k0, True, Z0, z0=start, soft=0.0, k1=k + 1,
-                                 points=pts).solve()  # into a wall that was not near the start)
+                                 points=pts).solve()
                 if on_solve is not None:
                     on_solve(sol, k + 1)
                 if not sol.success:
