@@ -387,7 +387,8 @@ def _stages(run: _Run) -> bool:
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
         an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
-        for rnd in range(config.obca_refine_rounds if config.active_set else 0):
+        rounds, rnd, restarted = (config.obca_refine_rounds if config.active_set else 0), 0, False
+        while rnd < rounds:
             Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
             T = steps_of(i, sol, cfg)
             chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, T if T.size else cfg.Ts_bar, config, {},
@@ -407,12 +408,16 @@ def _stages(run: _Run) -> bool:
             static_duals[i] = _refit(run, static_duals[i], changed, start_path(i), i, static_pts[i])
             free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
             sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
-            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, **clock_extra(i, sol, cfg))
-            if not sol.success:  # it started inside the obstacle it met: start over from the start path
+            rnd += 1
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
+            if not sol.success and not restarted:  # it started inside the obstacle it met: from the start path
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
                     f"path, with the added points")
                 sol = _clear(obca_problem(i, cfg).solve(), config)
-                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, restart=True, **clock_extra(i, sol, cfg))
+                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, restart=True, **clock_extra(i, sol, cfg))
+                # that solve went its own way from the start path (on a lot: 0.84 m into a wall that its
+                # blocks missed), so it gets an exact check of its own; a second restart is not tried
+                restarted, rounds = True, max(rounds, rnd + 1)
             if not sol.success:
                 return sol
         return sol

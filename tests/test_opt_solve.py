@@ -489,8 +489,17 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
             return Failing(prob)
         return prob
 
+    checked = []  # the single-car exact checks: (car, the path checked)
+
+    def check(scenario, guides, Z, U, Ts, config, pair_points, static_points, tag=1):
+        if len(Z) == 1:
+            checked.append((next(iter(Z)), next(iter(Z.values())).copy()))
+        return real_check(scenario, guides, Z, U, Ts, config, pair_points, static_points, tag)
+
+    real_check = solve_mod.dense_check
     monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
     monkeypatch.setattr(solve_mod, "build_obca", build)
+    monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
     r = solve(s, OptConfig(**CFG, obstacle_corridor=None))
     assert failed
@@ -500,6 +509,65 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     assert recs[1].extra.get("refine") == 1 and recs[2].extra.get("restart") is True
     assert r.status == "solved" and r.verified
     assert _clearance_static(s.scenario, r.progressive["obca"][car], stride=2) >= OptConfig().d_min - 1e-3
+    # the restart went its own way from the start path, so its solution had an exact check of its own
+    # (obca_refine_rounds 1: without the restart, the car would be checked once)
+    mine = [Z for c, Z in checked if c == car]
+    assert len(mine) == 2 and not np.allclose(mine[0], mine[1])  # the first solve's path, then the restart's
+
+
+def test_a_restart_whose_own_exact_check_fails_fails_the_car(monkeypatch):
+    # a solve from the start path that its exact check finds too close to an obstacle, and whose re-solve
+    # fails, is not recorded as a solved car (once a car went 0.84 m into a wall that way, unchecked); no
+    # second restart is tried
+    import cr_opt.solve as solve_mod
+
+    real_sel, real_build, real_check = solve_mod.static_selection, solve_mod.build_obca, solve_mod.dense_check
+    sel_calls, events, target = [], [], []
+
+    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
+        sel_calls.append(1)
+        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
+
+    class Failing:
+        def __init__(self, prob):
+            self.prob = prob
+
+        def solve(self):
+            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
+
+    def build(scenario, guide, cfg, Z0, U0, points, duals, **kw):
+        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals, **kw)
+        after_check = bool(events) and events[-1][:3] == ("check", guide.id, True)
+        events.append(("build", guide.id))
+        if after_check and target in ([], [guide.id]):  # the first car re-solved after a check: it fails
+            target[:] = [guide.id]
+            return Failing(prob)
+        return prob
+
+    def check(scenario, guides, Z, U, Ts, config, pair_points, static_points, tag=1):
+        chk = real_check(scenario, guides, Z, U, Ts, config, pair_points, static_points, tag)
+        if len(Z) == 1:
+            car = next(iter(Z))
+            before = [e for e in events if e[0] == "check" and e[1] == car]
+            if target == [car] and len(before) == 1:  # the restart's own check: a miss its blocks did not hold
+                chk.new_static = {car: {k: [0.999 * u for u in us] for k, us in before[0][3].items()}}
+                chk.min_static = -0.5
+            events.append(("check", car, bool(chk.new_static.get(car)), chk.new_static.get(car) or {}))
+        return chk
+
+    monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
+    monkeypatch.setattr(solve_mod, "build_obca", build)
+    monkeypatch.setattr(solve_mod, "dense_check", check)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, step_check=None, obca_retry=False))
+    assert target
+    car = target[0]
+    recs = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == car]
+    flow = [(rec.success, rec.extra.get("refine"), rec.extra.get("restart", False)) for rec in recs]
+    # first solve; the re-solve after its check fails; the restart solves; its own check finds a miss; that
+    # re-solve fails: the car has failed its OBCA stage, and no second restart is tried
+    assert flow[:4] == [(True, None, False), (False, 1, False), (True, 1, True), (False, 2, False)], flow
+    assert sum(f[2] for f in flow) == 1 and not any(f[0] for f in flow[3:]), flow
 
 
 def test_per_step_times_keep_the_cars_synchronised_and_verify():
