@@ -17,6 +17,7 @@ STEP_TIMES = ("shared", "per_step")
 STATIC_FORMS = ("obca", "halfplane", "halfplane_fixed")
 LINEAR_SOLVERS = ("mumps", "spral")  # what the casadi wheel ships; HSL is absent (and probing it can crash)
 MU_STRATEGIES = ("adaptive", "monotone")
+HESSIANS = ("exact", "limited-memory")
 
 
 _EXPONENT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
@@ -138,6 +139,9 @@ class OptConfig:
     # the joint stage's car-obstacle blocks: "obca" (the paper's, with duals) | "halfplane" (the body beyond the
     # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed)
     static_form: str = "obca"
+    # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
+    # (IPOPT's L-BFGS: no second derivatives, no inertia corrections)
+    joint_hessian: str = "exact"  # limited-memory: slower on 3 of 4 tuning lots (parking_4v 24.1 s against 16.6 s)
     halfplane_corners: float | None = None  # m: half-plane terms keep the body corners this near the nearest
     # "halfplane_fixed": re-solves of a clean joint solution with its own directions (parking_4v: trajectories
     # 19.5 s long instead of 20.7 s, OBCA 19.0 s, for 10 s more solving)
@@ -244,6 +248,7 @@ class OptConfig:
         self.guided_retry = tuple(float(q) for q in r)
         choice("step_time", STEP_TIMES)
         choice("static_form", STATIC_FORMS)
+        choice("joint_hessian", HESSIANS)
         choice("cost", COSTS)
         choice("final", FINALS)
         choice("linear_solver", LINEAR_SOLVERS)
@@ -293,6 +298,10 @@ class OptConfig:
         d["Ts_bounds"] = list(self.Ts_bounds)
         d["guided_retry"] = list(self.guided_retry)
         return d
+
+    def hessian(self, problem: str) -> str:
+        """The Hessian choice for an NLP by its name: ``joint_hessian`` for ``joint``; every other is exact."""
+        return self.joint_hessian if problem == "joint" else "exact"
 
     def ipopt_options(self) -> dict[str, Any]:
         """nlpsol options for IPOPT."""

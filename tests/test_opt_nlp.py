@@ -103,6 +103,28 @@ def test_block_derivatives_on_every_stage_of_a_two_car_solve(fixture, monkeypatc
         _assert_same(x, f, g, opts, rng, trials=2)
 
 
+def test_a_limited_memory_hessian_in_the_joint_stage_only(monkeypatch):
+    # joint_hessian: IPOPT's L-BFGS there (no second derivatives built), exact elsewhere
+    seen: dict[str, dict] = {}
+    real = ca.nlpsol
+
+    def spy(name, plugin, problem, opts):
+        seen.setdefault(name if name in ("joint", "joint_dual") else name.split("_")[0], opts)
+        return real(name, plugin, problem, opts)
+
+    monkeypatch.setattr(nlp_mod.ca, "nlpsol", spy)
+    cfg = OptConfig(degree=3, elements_per_step=2, joint_hessian="limited-memory")
+    res = solve(load_strategies(DATA / "opt_2v_conflict.json"), cfg)
+    assert res.status == "solved" and res.verified, res.verification["problems"]
+    assert seen["joint"]["ipopt.hessian_approximation"] == "limited-memory" and "hess_lag" not in seen["joint"]
+    for name in ("guided", "hobca", "obca", "joint_dual"):
+        assert "ipopt.hessian_approximation" not in seen[name] and "hess_lag" in seen[name], name
+    exact = solve(load_strategies(DATA / "opt_2v_conflict.json"), OptConfig(degree=3, elements_per_step=2))
+    assert exact.verified and sum(res.step_times) == pytest.approx(sum(exact.step_times), rel=0.05)
+    with pytest.raises(ValueError, match="joint_hessian"):
+        OptConfig(joint_hessian="bfgs")
+
+
 def _rosenbrock_chain(n: int = 40) -> NLP:
     p = NLP("chain")
     a = p.var("a", n, lb=-5.0, ub=5.0, init=-1.0)

@@ -40,6 +40,7 @@ obstacle_margin: 0.75     # m, static blocks only where the warm start is closer
 obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the obstacles near its strategy too; null = off
 refine_points: 16        # uniform block points per element the exact check finds violated
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
+joint_hessian: exact      # exact | limited-memory (IPOPT's L-BFGS) in the joint stage (measured: slower)
 static_form: obca         # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
 halfplane_corners: null   # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions

@@ -138,7 +138,10 @@ class NLP:
         opts = solver_options(config, warm)
         if budget is not None and np.isfinite(budget.remaining()):
             opts["ipopt.max_wall_time"] = max(budget.remaining(), 1e-3)
-        opts.update(_derivatives(x, self.f, self._g, g))
+        exact = config.hessian(self.name) == "exact"
+        if not exact:
+            opts["ipopt.hessian_approximation"] = "limited-memory"
+        opts.update(_derivatives(x, self.f, self._g, g, hessian=exact))
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
         def cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -166,13 +169,14 @@ def solver_options(config: OptConfig, warm: bool = False) -> dict:
     return opts
 
 
-def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Function]:
+def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = True) -> dict[str, ca.Function]:
     """IPOPT's derivative functions (nlpsol's grad_f, jac_g and hess_lag options), built block by block.
 
     CasADi's own derivatives of the whole problem colour the full Jacobian and Hessian and sweep the whole
     expression graph once per colour. Here every constraint block is differentiated with respect to the
     variables it holds only, and the pieces are scattered into place (the Hessian's overlapping entries
-    summed), so a sweep covers one block; the values are the same. ``g`` is the blocks stacked."""
+    summed), so a sweep covers one block; the values are the same. ``g`` is the blocks stacked. Without
+    ``hessian`` (IPOPT's limited-memory approximation) only the gradient and the Jacobian are built."""
     n = x.numel()
     f = ca.SX(f)  # a problem without an objective has f = 0
     index = {str(v): k for k, v in enumerate(ca.symvar(x))}
@@ -192,7 +196,8 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Fun
             hvals.append(H.nz[keep])
             hkeys.extend((cols[rr[q]], cols[cc[q]]) for q in keep)
 
-    add_upper(lam_f * ca.hessian(f, x)[0], list(range(n)))
+    if hessian:
+        add_upper(lam_f * ca.hessian(f, x)[0], list(range(n)))
     r = 0
     for b in blocks:
         k = b.numel()
@@ -202,10 +207,16 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Fun
             V = ca.vertcat(*v)
             P = ca.DM(ca.Sparsity.triplet(len(v), n, list(range(len(v))), cols), 1.0)
             jac.append(ca.mtimes(ca.jacobian(b, V), P))
-            add_upper(ca.hessian(ca.dot(lam_g[r:r + k], b), V)[0], cols)
+            if hessian:
+                add_upper(ca.hessian(ca.dot(lam_g[r:r + k], b), V)[0], cols)
         else:
             jac.append(ca.SX(k, n))
         r += k
+    J = ca.vertcat(*jac) if jac else ca.SX(0, n)
+    out = {"grad_f": ca.Function("nlp_grad_f", [x, p], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
+           "jac_g": ca.Function("nlp_jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"])}
+    if not hessian:  # IPOPT's limited-memory approximation: no second derivatives
+        return out
     # entries that several blocks share are summed by one sparse 0/1 matrix product
     unique = sorted(set(hkeys), key=lambda ij: (ij[1], ij[0]))  # column-major: the order of the nonzeros
     slot = {ij: q for q, ij in enumerate(unique)}
@@ -213,11 +224,9 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX) -> dict[str, ca.Fun
               1.0)
     sp = ca.Sparsity.triplet(n, n, [i for i, _ in unique], [j for _, j in unique])
     H = ca.SX(sp, ca.mtimes(S, ca.vertcat(*hvals))) if unique else ca.SX(n, n)
-    J = ca.vertcat(*jac) if jac else ca.SX(0, n)
-    return {"grad_f": ca.Function("nlp_grad_f", [x, p], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
-            "jac_g": ca.Function("nlp_jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
-            "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
-                                    ["triu_hess_gamma_x_x"])}
+    out["hess_lag"] = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
+                                  ["triu_hess_gamma_x_x"])
+    return out
 
 
 @dataclass
