@@ -385,18 +385,35 @@ def test_a_failed_joint_stage_is_retried_from_the_sequential_stage(monkeypatch):
     assert "seq" not in [rec.name for rec in off.stages] and off.status == "failed:joint"
 
 
+class _Failing:
+    """A problem whose solve is reported infeasible (the values are those of the real solve)."""
+
+    def __init__(self, prob):
+        self.prob = prob
+
+    def solve(self):
+        return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
+
+
+def _nothing_first(real_sel):
+    """``static_selection`` that selects nothing in its first two calls (the blocks of the two cars' OBCA
+    stages), so that both cars' first OBCA solves miss the obstacles."""
+    calls = []
+
+    def sel(scenario, Z, degree, margin, tag=0, **kw):
+        calls.append(1)
+        return {} if len(calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
+
+    return sel
+
+
 def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
     # the static blocks are pruned to where the guided path comes near an obstacle; a car that the OBCA solve
     # moves into another obstacle was accepted before. Here no block at all is selected from the guided path:
     # the exact check must find the penetration, add points and re-solve until the car is clear
     import cr_opt.solve as solve_mod
 
-    real = solve_mod.static_selection
-    calls = []
-
-    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
-        calls.append(1)  # the first two calls select the blocks of the two cars' OBCA stages
-        return {} if len(calls) <= 2 else real(scenario, Z, degree, margin, tag, **kw)
+    nothing_first = _nothing_first(solve_mod.static_selection)
 
     monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
     s = load_strategies(DATA / "opt_2v_conflict.json")
@@ -417,25 +434,17 @@ def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_st
     from cr_opt.stages.obca import corridor_selection
 
     real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
-    sel_calls, builds, failed = [], [], []
+    builds, failed = [], []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
-        sel_calls.append(1)
-        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
+    nothing_first = _nothing_first(real_sel)
 
-    class Failing:
-        def __init__(self, prob):
-            self.prob = prob
-
-        def solve(self):
-            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
 
     def build(scenario, guide, cfg, Z0, U0, points, duals):
         builds.append((guide.id, cfg.Ts_bar, {k: list(v) for k, v in points.items()}))
         prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
         if guide.id == 1 and not failed:  # car 1 drives down the slot
             failed.append(1)
-            return Failing(prob)
+            return _Failing(prob)
         return prob
 
     monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
@@ -465,18 +474,10 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     import cr_opt.solve as solve_mod
 
     real_sel, real_build = solve_mod.static_selection, solve_mod.build_obca
-    sel_calls, builds = [], []
+    builds = []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
-        sel_calls.append(1)
-        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
+    nothing_first = _nothing_first(real_sel)
 
-    class Failing:  # the first re-solve after an exact check: reported infeasible
-        def __init__(self, prob):
-            self.prob = prob
-
-        def solve(self):
-            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
 
     failed = []
 
@@ -486,7 +487,7 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
         prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
         if again and not failed:
             failed.append(guide.id)
-            return Failing(prob)
+            return _Failing(prob)
         return prob
 
     checked = []  # the single-car exact checks: (car, the path checked)
@@ -522,18 +523,10 @@ def test_a_restart_whose_own_exact_check_fails_fails_the_car(monkeypatch):
     import cr_opt.solve as solve_mod
 
     real_sel, real_build, real_check = solve_mod.static_selection, solve_mod.build_obca, solve_mod.dense_check
-    sel_calls, events, target = [], [], []
+    events, target = [], []
 
-    def nothing_first(scenario, Z, degree, margin, tag=0, **kw):
-        sel_calls.append(1)
-        return {} if len(sel_calls) <= 2 else real_sel(scenario, Z, degree, margin, tag, **kw)
+    nothing_first = _nothing_first(real_sel)
 
-    class Failing:
-        def __init__(self, prob):
-            self.prob = prob
-
-        def solve(self):
-            return replace(self.prob.solve(), success=False, status="Infeasible_Problem_Detected")
 
     def build(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         prob = real_build(scenario, guide, cfg, Z0, U0, points, duals, **kw)
@@ -541,7 +534,7 @@ def test_a_restart_whose_own_exact_check_fails_fails_the_car(monkeypatch):
         events.append(("build", guide.id))
         if after_check and target in ([], [guide.id]):  # the first car re-solved after a check: it fails
             target[:] = [guide.id]
-            return Failing(prob)
+            return _Failing(prob)
         return prob
 
     def check(scenario, guides, Z, U, Ts, config, pair_points, static_points, tag=1):
