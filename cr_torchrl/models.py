@@ -14,7 +14,9 @@ Two shapes are configured (``model=small``, the default, and ``model=nature``; f
   thread and 23 ms on two, against 93 ms and 45 ms as two convs (2-core machine, 2026-12-20). The conv
   bias folded into the table, an in-place ReLU and the head reading the lookup's output in its own (h, w, c)
   order took that update to 0.75x on two threads and 0.85x on one (in-process A/B, 8 alternations each,
-  2026-12-21).
+  2026-12-21). Gathering each window's table rows at precomputed grid positions from the stored uint8
+  classes (no unfold, no int64 copy of the grid) took the whole update step (sampling, loss, backward,
+  Adam, priorities) to 0.98x, bit-identical (the same weights after 20,480 frames of training).
 * ``nature``: the NatureCNN of Stable-Baselines3's CnnPolicy (32-64-64 channels, 8/4/3 kernels, 4/2/1
   strides, Linear 512), the paper's network.
 """
@@ -131,10 +133,17 @@ class SharedCNN(nn.Module):
         if self.fold:
             second = self.features[2]
             kh, kw = second.kernel_size
-            # row offset of each kernel position in the folded table; one extra class per position: the
-            # zero padding outside the grid (its table row is zero, as the padded input of the conv is)
-            self.register_buffer("fold_offsets", torch.arange(kh * kw).view(1, 1, 1, kh, kw)
-                                 * (self.decoder.n_out + 1), persistent=False)
+            (sh, sw), (ph, pw) = second.stride, second.padding
+            hp, wp = self.cell_shape[0] + 2 * ph, self.cell_shape[1] + 2 * pw
+            # the flat position in the padded cell grid of every (window, kernel position), windows in
+            # (h, w) order: one gather per batch gives the rows to sum (no unfold, no int64 copy of the grid)
+            pos = torch.arange(hp * wp).view(hp, wp).unfold(0, kh, sh).unfold(1, kw, sw).reshape(-1)
+            self.register_buffer("fold_positions", pos, persistent=False)
+            # plus the row offset of each kernel position in the folded table; one extra class per position:
+            # the zero padding outside the grid (its table row is zero, as the padded input of the conv is)
+            self.register_buffer("fold_offsets", (torch.arange(kh * kw) * (self.decoder.n_out + 1))
+                                 .repeat(pos.numel() // (kh * kw)), persistent=False)
+            self.fold_out = ((hp - kh) // sh + 1, (wp - kw) // sw + 1)
         # when the second conv's output goes straight into the head's first Linear (Flatten only between),
         # that Linear reads it in (h, w, c) order with its weight permuted to match: no copy of the activations
         # into (c, h, w) order (see _folded)
@@ -165,7 +174,7 @@ class SharedCNN(nn.Module):
         from :meth:`encode`; returns the action values ``[..., n_actions]``."""
         if self._is_cells(obs):
             lead = obs.shape[:-2]
-            cls = obs.reshape(-1, *obs.shape[-2:]).to(torch.int64)
+            cls = obs.reshape(-1, *obs.shape[-2:])  # uint8 as stored; _folded gathers from it as it is
         else:
             lead = obs.shape[:-3]
             x = obs.reshape(-1, *obs.shape[-3:])
@@ -180,11 +189,12 @@ class SharedCNN(nn.Module):
             conv = self.features[0]
             b, hh, ww = cls.shape
             w = conv.weight[:, :, 0, 0]  # [C_out, classes]
-            onehot = torch.zeros(b * hh * ww, w.shape[1], dtype=w.dtype).scatter_(1, cls.reshape(-1, 1), 1.0)
+            onehot = torch.zeros(b * hh * ww, w.shape[1], dtype=w.dtype).scatter_(1, cls.reshape(-1, 1).long(), 1.0)
             y = nn.functional.linear(onehot, w, conv.bias).view(b, hh, ww, -1).permute(0, 3, 1, 2)
             h = self.head(self.features[1:](y))
         else:
-            h = self.head(self.features(nn.functional.one_hot(cls, self.decoder.n_out).permute(0, 3, 1, 2).float()))
+            h = self.head(self.features(nn.functional.one_hot(cls.long(), self.decoder.n_out).permute(0, 3, 1, 2)
+                                        .float()))
         q = self.out(h)
         if self.value is not None:
             q = self.value(h) + q - q.mean(-1, keepdim=True)
@@ -194,7 +204,7 @@ class SharedCNN(nn.Module):
         """The first two conv layers (and their ReLUs) on cell classes ``[b, h, w]`` as one table lookup; with
         ``fold_head``, also the head's first Linear (before its activation)."""
         first, second = self.features[0], self.features[2]
-        (kh, kw), (sh, sw), (ph, pw) = second.kernel_size, second.stride, second.padding
+        (kh, kw), (ph, pw) = second.kernel_size, second.padding
         n = self.decoder.n_out
         rows = torch.relu(first.weight[:, :, 0, 0].t() + first.bias)  # [classes, C1]: the first layer's outputs
         rows = torch.cat([rows, rows.new_zeros(1, rows.shape[1])])  # the padding class
@@ -203,10 +213,10 @@ class SharedCNN(nn.Module):
         # so each output gets it once (one add on the small table, not on every output)
         table = torch.cat([table[:1] + second.bias, table[1:]]).reshape(kh * kw * (n + 1), -1)
         b = cls.shape[0]
-        padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n)
-        win = padded.unfold(1, kh, sh).unfold(2, kw, sw)  # [b, oh, ow, kh, kw]: the classes under the kernel
-        oh, ow = win.shape[1], win.shape[2]
-        y = _BagSum.apply(table, (win + self.fold_offsets).reshape(b * oh * ow, kh * kw)).relu_()  # [b*oh*ow, C2]
+        padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n).view(b, -1)
+        idx = (padded[:, self.fold_positions] + self.fold_offsets).view(-1, kh * kw)  # int64 table rows
+        oh, ow = self.fold_out
+        y = _BagSum.apply(table, idx).relu_()  # [b*oh*ow, C2]
         if not self.fold_head:
             return self.features[4:](y.view(b, oh, ow, -1).permute(0, 3, 1, 2))
         lin = self.head[0]
