@@ -133,17 +133,17 @@ class SharedCNN(nn.Module):
         if self.fold:
             second = self.features[2]
             kh, kw = second.kernel_size
+            # row offset of each kernel position in the folded table; one extra class per position: the
+            # zero padding outside the grid (its table row is zero, as the padded input of the conv is)
+            self.register_buffer("fold_offsets", torch.arange(kh * kw).view(1, 1, 1, kh, kw)
+                                 * (self.decoder.n_out + 1), persistent=False)
             (sh, sw), (ph, pw) = second.stride, second.padding
             hp, wp = self.cell_shape[0] + 2 * ph, self.cell_shape[1] + 2 * pw
-            # the flat position in the padded cell grid of every (window, kernel position), windows in
-            # (h, w) order: one gather per batch gives the rows to sum (no unfold, no int64 copy of the grid)
-            pos = torch.arange(hp * wp).view(hp, wp).unfold(0, kh, sh).unfold(1, kw, sw).reshape(-1)
-            self.register_buffer("fold_positions", pos, persistent=False)
-            # plus the row offset of each kernel position in the folded table; one extra class per position:
-            # the zero padding outside the grid (its table row is zero, as the padded input of the conv is)
-            self.register_buffer("fold_offsets", (torch.arange(kh * kw) * (self.decoder.n_out + 1))
-                                 .repeat(pos.numel() // (kh * kw)), persistent=False)
             self.fold_out = ((hp - kh) // sh + 1, (wp - kw) // sw + 1)
+            # the flat position in the padded cell grid of every (window, kernel position), windows in (h, w)
+            # order: one gather per batch gives the classes under the kernel (no unfold, no int64 copy of the
+            # grid). A constant, not a buffer: the buffers are in checkpoints (the loss's parameter copies)
+            self._fold_positions = torch.arange(hp * wp).view(hp, wp).unfold(0, kh, sh).unfold(1, kw, sw).reshape(-1)
         # when the second conv's output goes straight into the head's first Linear (Flatten only between),
         # that Linear reads it in (h, w, c) order with its weight permuted to match: no copy of the activations
         # into (c, h, w) order (see _folded)
@@ -213,9 +213,10 @@ class SharedCNN(nn.Module):
         # so each output gets it once (one add on the small table, not on every output)
         table = torch.cat([table[:1] + second.bias, table[1:]]).reshape(kh * kw * (n + 1), -1)
         b = cls.shape[0]
-        padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n).view(b, -1)
-        idx = (padded[:, self.fold_positions] + self.fold_offsets).view(-1, kh * kw)  # int64 table rows
         oh, ow = self.fold_out
+        padded = nn.functional.pad(cls, (pw, pw, ph, ph), value=n).view(b, -1)
+        win = padded[:, self._fold_positions].view(b * oh * ow, kh * kw)
+        idx = win + self.fold_offsets.view(1, kh * kw)  # int64 rows of the table
         y = _BagSum.apply(table, idx).relu_()  # [b*oh*ow, C2]
         if not self.fold_head:
             return self.features[4:](y.view(b, oh, ow, -1).permute(0, 3, 1, 2))

@@ -70,3 +70,17 @@ def test_numbers_with_an_exponent_are_numbers():
 
     c = OptConfig.from_dict(yaml.safe_load("d_min: 5e-2\nipopt: {mu_init: 1e-2, print_timing_statistics: 'no'}"))
     assert c.d_min == 0.05 and c.ipopt == {"mu_init": 0.01, "print_timing_statistics": "no"}
+
+
+def test_importing_cr_opt_pins_casadis_openblas_to_one_thread_unless_the_user_set_it():
+    import os
+    import subprocess
+    import sys
+
+    code = "import os, cr_opt; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "2"
