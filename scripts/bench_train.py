@@ -148,6 +148,29 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
     return statistics.mean(vals) if vals and all(v is not None for v in vals) else None
 
 
+def seeds_verdict(rows: list[dict[str, Any]]) -> tuple[str, bool]:
+    """Issue 12's target over one scenario's seeds, and whether it is met: every seed solved with a strategy
+    that replays clean, the mean makespan of the strategies cr-rollout writes <= 8, every seed within 6 min.
+    The policies' own greedy schedules are named beside it (they are not retimed)."""
+    missed = []
+    if not rows or not all(r["solved"] for r in rows):
+        missed.append(f"{sum(r['solved'] for r in rows)}/{len(rows)} seeds solved")
+    if not all(r.get("replay") == "ok" for r in rows):
+        missed.append("a strategy fails the replay check")
+    mean = _mean(rows, "makespan")
+    if mean is None or mean > 8:
+        missed.append(f"strategies' mean makespan {fmt(mean, '.2f')} > 8")
+    slow = [r["seed"] for r in rows if r["wall_s"] > 360]
+    if slow:
+        missed.append(f"seed(s) {', '.join(map(str, slow))} over 6 min")
+    own = _mean(rows, "best_makespan")
+    text = ("target (every seed solved, the strategies' mean makespan <= 8, each seed within 6 min): "
+            + ("met" if not missed else "missed: " + "; ".join(missed))
+            + f"; the policies' own greedy schedules: mean {fmt(own, '.2f')}"
+            + ("" if own is None else f" ({'<=' if own <= 8 else '>'} 8)"))
+    return text, not missed
+
+
 def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, str]]) -> str:
     lines = [f"bench_train: default preset (train.stop=best), torch threads per config; {os.cpu_count()} CPUs "
              f"(load {os.getloadavg()[0]:.1f} at the end; shared machine, wall-clock is noisy)",
@@ -172,7 +195,7 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
                      f"{fmt(_mean([r for r in rs if r['solved']], 'makespan'), '.2f')} over the "
                      f"{sum(r['solved'] for r in rs)} solved runs; longest wall-clock "
                      f"{max(r['wall_s'] for r in rs):.0f} s; {sum(r['wall_s'] <= 360 for r in rs)}/{len(rs)} "
-                     f"within 6 min (target: mean best makespan <= 8, each seed within 6 min)")
+                     f"within 6 min.\n{sc}: {seeds_verdict(rs)[0]}")
     return "\n".join(lines)
 
 

@@ -97,3 +97,16 @@ def test_the_replay_column_does_not_read_as_a_solve_for_a_failed_rollout(bench):
     assert mod.replay_label("ok", False, 0) == "ok (incomplete)"
     assert mod.replay_label("ok", True, 1) == "ok (1 collision)"
     assert mod.replay_label("FAIL", False, 0) == "FAIL"
+
+
+def test_the_seeds_verdict_reads_the_strategies_and_names_what_is_missed(bench):
+    mod, _ = bench
+    row = {"seed": 0, "solved": True, "replay": "ok", "makespan": 7, "best_makespan": 9, "wall_s": 300.0}
+    text, ok = mod.seeds_verdict([row, {**row, "seed": 1, "makespan": 9}])
+    assert ok and ": met;" in text and "own greedy schedules: mean 9.00 (> 8)" in text
+    for bad, why in (({"makespan": 11}, "mean makespan 9.00 > 8"), ({"wall_s": 361.0}, "seed(s) 1 over 6 min"),
+                     ({"solved": False, "makespan": None}, "1/2 seeds solved"),
+                     ({"replay": "FAIL"}, "fails the replay check")):
+        text, ok = mod.seeds_verdict([row, {**row, "seed": 1, **bad}])
+        assert not ok and why in text, (bad, text)
+    assert not mod.seeds_verdict([])[1]
