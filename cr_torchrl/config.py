@@ -64,7 +64,7 @@ class EnvConfig:
     move_check: str = BODY.move_check  # the moves the move check covers (all, reverse, start)
     # training only: each car's chance to start an episode at a random pose from which it can arrive alone
     # (exploring starts, cr_torchrl/envs/starts.py); evaluation and cr-rollout start at the scenario's start.
-    # 0.5 solved both generated tuning lots that 0 left unsolved in 14.5 min (README, Measured performance)
+    # 0.5 solved both generated tuning lots that 0 left unsolved in 14.5 min (benchmarks/RESULTS.md)
     random_start: float = 0.5
 
 
