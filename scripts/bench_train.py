@@ -195,7 +195,7 @@ def seeds_table(rows: list[dict[str, Any]], optima: dict[str, tuple[int | None, 
                      f"{fmt(_mean([r for r in rs if r['solved']], 'makespan'), '.2f')} over the "
                      f"{sum(r['solved'] for r in rs)} solved runs; longest wall-clock "
                      f"{max(r['wall_s'] for r in rs):.0f} s; {sum(r['wall_s'] <= 360 for r in rs)}/{len(rs)} "
-                     f"within 6 min.\n{sc}: {seeds_verdict(rs)[0]}")
+                     f"within 6 min." + (f"\n{sc}: {seeds_verdict(rs)[0]}" if sc == "parking_4v" else ""))
     return "\n".join(lines)
 
 

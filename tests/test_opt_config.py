@@ -1,6 +1,9 @@
 """OptConfig: defaults, the YAML mirror, and errors that name the field."""
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -73,10 +76,6 @@ def test_numbers_with_an_exponent_are_numbers():
 
 
 def test_importing_cr_opt_pins_casadis_openblas_to_one_thread_unless_the_user_set_it():
-    import os
-    import subprocess
-    import sys
-
     code = "import os, cr_opt; print(os.environ['OPENBLAS_NUM_THREADS'])"
     env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
