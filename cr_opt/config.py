@@ -137,12 +137,16 @@ class OptConfig:
     # of 5 a joint iteration cost a third less, but 2 of 7 tuning lots got slower and 1 ran out of time
     static_columns: int | None = None
     # the joint stage's car-obstacle blocks: "obca" (the paper's, with duals) | "halfplane" (the body beyond the
-    # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed)
-    static_form: str = "obca"
+    # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed:
+    # fresh seed 47, a paired median of 0.75x OBCA's solve time, but one lot more failed)
+    static_form: str = "halfplane_fixed"
+    # where the joint stage fails with static_form's blocks, it is solved again from the same start with these
+    # (None: no second form); the retries after it (joint_retry) keep the second form
+    static_fallback: str | None = "obca"
     # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
     # (IPOPT's L-BFGS: no second derivatives, no inertia corrections)
     joint_hessian: str = "exact"  # limited-memory: slower on 3 of 4 tuning lots (parking_4v 24.1 s against 16.6 s)
-    halfplane_corners: float | None = None  # m: half-plane terms keep the body corners this near the nearest
+    halfplane_corners: float | None = 1.0  # m: half-plane terms keep the body corners this near the nearest
     # "halfplane_fixed": re-solves of a clean joint solution with its own directions (parking_4v: trajectories
     # 19.5 s long instead of 20.7 s, OBCA 19.0 s, for 10 s more solving)
     halfplane_refits: int = 0
@@ -248,6 +252,8 @@ class OptConfig:
         self.guided_retry = tuple(float(q) for q in r)
         choice("step_time", STEP_TIMES)
         choice("static_form", STATIC_FORMS)
+        if self.static_fallback is not None:
+            choice("static_fallback", STATIC_FORMS)
         choice("joint_hessian", HESSIANS)
         choice("cost", COSTS)
         choice("final", FINALS)

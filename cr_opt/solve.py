@@ -7,7 +7,9 @@ other, or else stitched), 5 car-car
 duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: per_step``, one per grid step
 shared by the cars (re-solved while the exact check finds violations; with ``joint_window`` set, a
 horizon longer than ``joint_window + joint_overlap`` grid steps is solved a window of steps at a time,
-``cr_opt.stages.windows``). Where the joint stage fails it is tried again from the sequential stage, in
+``cr_opt.stages.windows``). With ``static_fallback`` set, a joint stage that fails with ``static_form``'s
+car-obstacle blocks is solved again from the same start with the fallback's. Where the joint stage fails
+it is tried again from the sequential stage, in
 which each car in turn keeps clear of the cars solved before it. A stage that fails is recorded and the
 next stage still starts from its iterate.
 
@@ -209,6 +211,7 @@ def solve(strategies: Strategies, config: OptConfig | None = None, progress: Pro
             stopped = _Stop(budget.reason or "timeout", run.stage)
         except _Failed as e:
             failed = e
+    run.config = config  # a static_fallback swaps the form for the joint stages
     if failed is not None:
         status = f"failed:{failed.stage}"
     elif stopped is not None:
@@ -445,7 +448,17 @@ def _stages(run: _Run) -> bool:
     seq_clean = False
     if config.sequential and len(ids) > 1:
         seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
-    joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
+    fallback = config.static_fallback if config.static_fallback != config.static_form else None
+    if fallback is None:
+        joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
+    else:  # the first form's rounds add blocks of their own: the second form starts from the same sets
+        joint_ok, status = _joint_stage(run, {i: Zc[i].copy() for i in ids}, {i: Uc[i].copy() for i in ids},
+                                        Ts0, dict(static_pts), dict(static_duals), sols)
+        if not joint_ok:
+            say(f"stage joint: {status} with {config.static_form} blocks; solving it again with {fallback} "
+                f"blocks from the same start")
+            config = run.config = replace(config, static_form=fallback)
+            joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
     if not joint_ok and config.joint_retry and not config.sequential and len(ids) > 1:
         # from the single-car solutions the joint stage failed: start again from trajectories in which each
         # car keeps clear of the cars before it (less overlap, another way into the problem)
@@ -595,7 +608,8 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         status = sol.status
         npair = sum(len(v) for v in pair_pts.values())
         nstat = sum(len(c) for p in static_pts.values() for c in p.values())
-        run.record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat, **extra)
+        run.record("joint", sol, None, round=rnd, pair_points=npair, static_points=nstat,
+                   static_form=config.static_form, **extra)
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:

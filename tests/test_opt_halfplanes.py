@@ -87,8 +87,8 @@ def test_a_halfplane_block_keeps_the_body_clear_of_the_obstacle(form):
 def test_two_cars_solve_and_verify_with_halfplane_blocks(form):
     s = load_strategies(DATA / "opt_2v_conflict.json")
     base = dict(degree=3, elements_per_step=2)
-    ref = solve(s, OptConfig(**base))
-    r = solve(s, OptConfig(**base, static_form=form))
+    ref = solve(s, OptConfig(**base, static_form="obca"))
+    r = solve(s, OptConfig(**base, static_form=form, halfplane_corners=None))
     assert r.status == "solved" and r.verification["passed"], r.verification
     joint = [st for st in r.stages if st.name == "joint"]
     ref_joint = [st for st in ref.stages if st.name == "joint"]
@@ -127,3 +127,48 @@ def test_a_failed_refit_round_keeps_the_clean_round_before_it(monkeypatch):
     assert len(joint) == 2 and joint[0].success and not joint[1].success
     assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
     assert any("keeping the clean round before it" in m for m in lines)
+
+
+def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallback_form(monkeypatch):
+    import cr_opt.solve as S
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    real = S.build_joint
+
+    def build(scenario, guides, config, *a, **k):  # every half-plane joint problem fails
+        prob = real(scenario, guides, config, *a, **k)
+        if config.static_form != "obca":
+            solve_ = prob.solve
+
+            def failing():
+                sol = solve_()
+                sol.success, sol.status = False, "Infeasible_Problem_Detected"
+                return sol
+
+            prob.solve = failing
+        return prob
+
+    monkeypatch.setattr(S, "build_joint", build)
+    base = dict(degree=3, elements_per_step=2, static_form="halfplane_fixed")
+    lines: list[str] = []
+    r = solve(s, OptConfig(**base, static_fallback="obca"), progress=lines.append)
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert [st.extra["static_form"] for st in joint][:2] == ["halfplane_fixed", "obca"]
+    assert not joint[0].success and joint[1].success
+    assert not any(st.name == "seq" for st in r.stages)  # the fallback came before the sequential retry
+    assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
+    assert any("solving it again with obca blocks" in m for m in lines)
+
+    r = solve(s, OptConfig(**base, static_fallback=None))  # no fallback: the sequential retry, half-planes
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert all(st.extra["static_form"] == "halfplane_fixed" and not st.success for st in joint)
+    assert any(st.name == "seq" for st in r.stages)
+    assert r.stage != "joint"  # no joint round converged: the result is the sequential stage's, or older
+
+
+def test_the_fallback_form_is_validated():
+    from cr_opt.config import OptConfigError
+
+    with pytest.raises(OptConfigError, match="static_fallback"):
+        OptConfig(static_fallback="halfplanes").validate()
+    OptConfig(static_fallback="obca").validate()
