@@ -24,6 +24,7 @@ pair_margin: 1.5          # m, car-car blocks only where the warm start is close
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
+obca_restart_depth: null  # m: an OBCA solve the exact check finds this deep in an obstacle is solved again from the start path (null: from the solution)
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_chain: true          # those retries start from the car's steps solved one after another (hard bounds)
@@ -41,9 +42,9 @@ obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the o
 refine_points: 16        # uniform block points per element the exact check finds violated
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
 joint_hessian: exact      # exact | limited-memory (IPOPT's L-BFGS) in the joint stage (measured: slower)
-static_form: halfplane_fixed  # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
-static_fallback: obca     # where the joint stage fails with static_form's blocks: solved again with these from the same start (null = none)
-halfplane_corners: 1.0    # m, half-plane terms keep only the body corners this near the nearest (null = all four)
+static_form: obca         # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
+static_fallback: null     # where the joint stage fails with static_form's blocks: solved again with these from the same start (null = none)
+halfplane_corners: null   # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
 halfplane_margin: null    # m, half-plane blocks: the joint stage also takes every obstacle this near a warm start (null = obstacle_margin only)
 interval_gap: 0.6         # element units: blocks at consecutive points this close share one direction (null: every point alone)
@@ -51,6 +52,6 @@ interval_split: false     # an interval no shared direction clears at a warm sta
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best
-isolate_above: 20000      # problems with more variables: IPOPT in a child process, killed just after the time limit; null = never
+isolate_above: 2000       # problems with more variables: IPOPT in a child process, killed just after the time limit (0 = all); null = never
 print_level: 0            # IPOPT print level
 ipopt: {}                 # extra IPOPT options, e.g. {mumps_pivtol: 1.0e-4}
