@@ -129,9 +129,6 @@ class OptConfig:
     active_set_rounds: int = 5
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
     # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
-    # m: where the exact check finds a converged OBCA solve this deep inside an obstacle, the car is solved
-    # again from its start path with the added points, not from that solution (None: from the solution)
-    obca_restart_depth: float | None = None
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
@@ -142,7 +139,7 @@ class OptConfig:
     # the joint stage's car-obstacle blocks: "obca" (the paper's, with duals) | "halfplane" (the body beyond the
     # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed).
     # halfplane_fixed with halfplane_corners 1.0 and the OBCA fallback was tried as the default and dropped:
-    # fresh seed 48, 13 of 16 lots solved against 15 (two joint solves degenerated, 3.8 s an iteration)
+    # fresh seed 48, 13 of 16 lots solved against 15 (two joint solves degenerated, 3.8-4.1 s an iteration)
     static_form: str = "obca"
     # where the joint stage fails with static_form's blocks, it is solved again from the same start with these
     # (None: no second form); the retries after it (joint_retry) keep the second form
@@ -171,7 +168,7 @@ class OptConfig:
     # problems with more variables than this run IPOPT in a forked child that is killed just after the time
     # limit: one MUMPS factorisation of a diverging 58k-variable joint problem took 30 s, and no signal
     # reaches Python inside it (None: always in-process; so too without fork or off the main thread). Degenerate
-    # joint problems of 5k and 15k variables took 3.8 s an iteration (MUMPS's workspace grown 256-fold) and the
+    # joint problems of 5k and 15k variables took 3.8-4.1 s an iteration (MUMPS's workspace grown 256-fold) and the
     # 15k one ended a solve 64 s past its limit (it was 20k). A fork costs a few ms: the small problems stay
     isolate_above: int | None = 2_000
     print_level: int = 0
@@ -211,7 +208,6 @@ class OptConfig:
         pos_int("mumps_mem_percent", 0)
         pos_int("active_set_rounds", 0)
         pos_int("obca_refine_rounds", 0)
-        pos_num("obca_restart_depth", allow_zero=True, allow_none=True)
         pos_int("dense_check_points")
         if self.static_columns is not None:
             pos_int("static_columns")

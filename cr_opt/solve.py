@@ -410,17 +410,12 @@ def _stages(run: _Run) -> bool:
             duals = _refit(run, duals, changed, Z, i, static_pts[i])
             static_duals[i] = _refit(run, static_duals[i], changed, start_path(i), i, static_pts[i])
             free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
-            deep = (not restarted and config.obca_restart_depth is not None
-                    and chk.min_static < -config.obca_restart_depth)
+            sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
             rnd += 1
-            if not deep:
-                sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(),
-                             config)
-                record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
-            if (deep or not sol.success) and not restarted:  # it starts inside the obstacle: from the start path
-                say(f"stage obca car {i}: " + ("that solution is deep inside an obstacle" if deep else
-                                               "the re-solve from the checked solution failed") +
-                    "; again from its start path, with the added points")
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
+            if not sol.success and not restarted:  # it started inside the obstacle it met: from the start path
+                say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
+                    f"path, with the added points")
                 sol = _clear(obca_problem(i, cfg).solve(), config)
                 record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, restart=True, **clock_extra(i, sol, cfg))
                 # that solve went its own way from the start path (on a lot: 0.84 m into a wall that its
