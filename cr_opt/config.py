@@ -169,7 +169,7 @@ class OptConfig:
     # limit: one MUMPS factorisation of a diverging 58k-variable joint problem took 30 s, and no signal
     # reaches Python inside it (None: always in-process; so too without fork or off the main thread). Degenerate
     # joint problems of 5k and 15k variables took 3.8-4.1 s an iteration (MUMPS's workspace grown 256-fold) and the
-    # 15k one ended a solve 64 s past its limit (it was 20k). A fork costs a few ms: the small problems stay
+    # 15k one ended a solve 64 s past its limit (it was 20k). A fork costs a few ms, so small problems stay in-process
     isolate_above: int | None = 2_000
     print_level: int = 0
     ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}
