@@ -144,6 +144,10 @@ class OptConfig:
     # where the joint stage fails with static_form's blocks, it is solved again from the same start with these
     # (None: no second form); the retries after it (joint_retry) keep the second form
     static_fallback: str | None = None
+    # ms per iteration per 1000 variables: a joint solve whose last 3 iterations averaged slower is stopped and
+    # has failed (None: no watch). With static_fallback, the fallback form's solves are not watched. Joint solves
+    # of seeds 47-48: at most 14 (median 5.7) where healthy; 271 and 733 where degenerate
+    joint_slow_iteration: float | None = None
     # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
     # (IPOPT's L-BFGS: no second derivatives, no inertia corrections)
     joint_hessian: str = "exact"  # limited-memory: slower on 3 of 4 tuning lots (parking_4v 24.1 s against 16.6 s)
@@ -257,6 +261,7 @@ class OptConfig:
         choice("static_form", STATIC_FORMS)
         if self.static_fallback is not None:
             choice("static_fallback", STATIC_FORMS)
+        pos_num("joint_slow_iteration", allow_none=True)
         choice("joint_hessian", HESSIANS)
         choice("cost", COSTS)
         choice("final", FINALS)

@@ -457,7 +457,7 @@ def _stages(run: _Run) -> bool:
         if not joint_ok:
             say(f"stage joint: {status} with {config.static_form} blocks; solving it again with {fallback} "
                 f"blocks from the same start")
-            config = run.config = replace(config, static_form=fallback)
+            config = run.config = replace(config, static_form=fallback, joint_slow_iteration=None)
             joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
     if not joint_ok and config.joint_retry and not config.sequential and len(ids) > 1:
         # from the single-car solutions the joint stage failed: start again from trajectories in which each

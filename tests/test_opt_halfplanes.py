@@ -172,3 +172,13 @@ def test_the_fallback_form_is_validated():
     with pytest.raises(OptConfigError, match="static_fallback"):
         OptConfig(static_fallback="halfplanes").validate()
     OptConfig(static_fallback="obca").validate()
+
+
+def test_a_watched_halfplane_joint_solve_that_is_too_slow_hands_over_to_the_fallback():
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed", static_fallback="obca",
+                           joint_slow_iteration=1e-9))  # every watched iteration is too slow
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert joint[0].status == "Stopped_Slow_Iterations" and joint[0].extra["static_form"] == "halfplane_fixed"
+    assert all(st.extra["static_form"] == "obca" for st in joint[1:]) and joint[1].success  # not watched
+    assert r.status == "solved" and r.verification["passed"]

@@ -257,3 +257,20 @@ def test_an_isolated_answer_survives_a_stop_that_comes_while_it_is_written(monke
     with nlp_mod.use_budget(Budget(60.0)):
         sol = _rosenbrock_chain().build(OptConfig(isolate_above=0)).solve()
     assert sol.status.startswith("error: ") and "incomplete" in sol.status and not sol.success
+
+
+def test_a_watched_solve_stops_when_its_iterations_are_too_slow_in_process_and_isolated():
+    from cr_opt.budget import Budget
+
+    plain = _rosenbrock_chain().build(OptConfig()).solve()
+    assert plain.success and plain.iterations > 10
+    fast = _rosenbrock_chain().build(OptConfig(), slow=1e6).solve()  # far above what it takes: no stop
+    assert (fast.status, fast.iterations) == (plain.status, plain.iterations)
+    slow = _rosenbrock_chain().build(OptConfig(), slow=1e-9).solve()  # any iteration is too slow
+    assert slow.status == nlp_mod.SLOW and not slow.success
+    assert slow.iterations == nlp_mod.SLOW_WINDOW  # stopped as soon as the window is full
+    with nlp_mod.use_budget(Budget(60.0)):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=0), slow=1e-9)
+    assert prob.isolated()
+    iso = prob.solve()
+    assert (iso.status, iso.iterations) == (slow.status, slow.iterations)

@@ -153,7 +153,7 @@ def build_joint(scenario: Scenario, guides: dict[int, CarGuide], config: OptConf
     add_pair_obca(nlp, lambda i, us: states_at(Zsym[i], us, config.degree), pair_points, scenario,
                   config.d_min + config.clearance_margin, init.pairs, config.dual_reg, config.dual_norm_min,
                   config.soft_joint, config.interval_gap)
-    prob = nlp.build(config, warm=warm is not None or bool(multipliers))
+    prob = nlp.build(config, warm=warm is not None or bool(multipliers), slow=config.joint_slow_iteration)
     for i in guides:
         prob.set_initial(f"c{i}Z", init.Z[i])
         prob.set_initial(f"c{i}U", init.U[i])

@@ -25,6 +25,8 @@ from cr_opt.config import OptConfig
 
 INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
+SLOW = "Stopped_Slow_Iterations"  # a watched solve whose iterations got too slow (see NLP.build's ``slow``)
+SLOW_WINDOW = 3  # iterations the watch averages over
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
 
@@ -127,10 +129,12 @@ class NLP:
     def minimize(self, f) -> None:
         self.f = f
 
-    def build(self, config: OptConfig, warm: bool = False) -> Problem:
+    def build(self, config: OptConfig, warm: bool = False, slow: float | None = None) -> Problem:
         """Make the IPOPT solver. ``warm``: the problem will get a primal-dual warm start (IPOPT's
         warm_start_init_point, with small bound pushes and a small initial barrier parameter). Under
-        :func:`use_budget`, IPOPT stops at the budget's deadline and a signal aborts the solve."""
+        :func:`use_budget`, IPOPT stops at the budget's deadline and a signal aborts the solve. ``slow``
+        (ms per iteration per 1000 variables): where IPOPT's last ``SLOW_WINDOW`` iterations took longer than
+        that on average, it stops and the solve fails with the status ``SLOW``."""
         t0 = time.perf_counter()
         budget = _BUDGET.get()
         x = ca.vertcat(*self._x)
@@ -142,6 +146,10 @@ class NLP:
         if not exact:
             opts["ipopt.hessian_approximation"] = "limited-memory"
         opts.update(_derivatives(x, self.f, self._g, g, hessian=exact))
+        watch = None
+        if slow is not None:
+            watch = _SlowWatch(x.numel(), g.numel(), slow * 1e-6 * x.numel())
+            opts["iteration_callback"] = watch
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
         def cat(parts: list[np.ndarray]) -> np.ndarray:
@@ -151,8 +159,48 @@ class NLP:
                        cat(self._lbg), cat(self._ubg), dict(self.gblocks), budget=budget,
                        isolate_above=config.isolate_above)
         prob.lam_x0, prob.lam_g0 = np.zeros(len(prob.x0)), np.zeros(len(prob.lbg))
+        prob.watch = watch
         prob.build_seconds = time.perf_counter() - min(t0, self._t0)
         return prob
+
+
+class _SlowWatch(ca.Callback):
+    """IPOPT's iteration callback: asks it to stop once its last SLOW_WINDOW iterations averaged more than
+    ``limit`` seconds. A degenerate joint problem (its KKT regularisation at 1e14, MUMPS's workspace grown
+    256-fold) took 3.8 s an iteration where healthy ones of its size took under 0.1 s."""
+
+    def __init__(self, nx: int, ng: int, limit: float):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.limit = nx, ng, limit
+        self.times: list[float] = []
+        self.construct("slow_watch", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        t = self.times
+        t.append(time.perf_counter())
+        return [1 if len(t) > SLOW_WINDOW and (t[-1] - t[-1 - SLOW_WINDOW]) / SLOW_WINDOW > self.limit else 0]
 
 
 def solver_options(config: OptConfig, warm: bool = False) -> dict:
@@ -264,6 +312,7 @@ class Problem:
     lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     budget: Budget | None = field(repr=False, default=None)
     isolate_above: int | None = None  # OptConfig.isolate_above
+    watch: _SlowWatch | None = field(repr=False, default=None)  # NLP.build's ``slow`` watch, kept alive
 
     @property
     def size(self) -> tuple[int, int]:
@@ -389,6 +438,8 @@ class Problem:
         t0 = time.perf_counter()
         budget = self.budget
         killed = False
+        if self.watch is not None:
+            self.watch.times.clear()
         try:
             if budget is not None and budget.reason:
                 raise SolverInterrupt(budget.reason)
@@ -405,6 +456,8 @@ class Problem:
             x, f, g, lx, lg, status, success, iters = out
             if budget is not None and (budget.reason or status == "Maximum_WallTime_Exceeded"):
                 status, success = STOPPED, False
+            elif self.watch is not None and status == "User_Requested_Stop":
+                status, success = SLOW, False
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
             killed = isinstance(e, SolverKilled)
