@@ -42,8 +42,8 @@ def dump(strategies_file: str, out: Path, stage: str, overrides: list[str]) -> l
     written: list[Path] = []
     real_build, real_solve = nlp_mod.NLP.build, nlp_mod.Problem.solve
 
-    def build(self, config, warm=False):
-        prob = real_build(self, config, warm)
+    def build(self, config, warm=False, slow=None):
+        prob = real_build(self, config, warm, slow)
         if self.name == stage:
             x = ca.vertcat(*self._x)
             g = ca.vertcat(*self._g) if self._g else ca.SX(0, 1)
