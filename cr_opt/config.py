@@ -138,20 +138,21 @@ class OptConfig:
     static_columns: int | None = None
     # the joint stage's car-obstacle blocks: "obca" (the paper's, with duals) | "halfplane" (the body beyond the
     # obstacle's supporting line along a direction, one variable) | "halfplane_fixed" (that direction fixed).
-    # halfplane_fixed with halfplane_corners 1.0 and the OBCA fallback was tried as the default and dropped:
-    # fresh seed 48, 13 of 16 lots solved against 15 (two joint solves degenerated, 3.8-4.1 s an iteration)
-    static_form: str = "obca"
+    # halfplane_fixed (corners 1.0, the OBCA fallback, the slow-iteration watch) against "obca" on the fresh
+    # seed 49: 13 of 16 lots solved against 12, paired time median 0.90x. Without the watch (seed 48): 13
+    # against 15, since two half-plane joint solves degenerated (3.8-4.1 s an iteration) and used the budget
+    static_form: str = "halfplane_fixed"
     # where the joint stage fails with static_form's blocks, it is solved again from the same start with these
     # (None: no second form); the retries after it (joint_retry) keep the second form
-    static_fallback: str | None = None
+    static_fallback: str | None = "obca"
     # ms per iteration per 1000 variables: a joint solve whose last 3 iterations averaged slower is stopped and
     # has failed (None: no watch). With static_fallback, the fallback form's solves are not watched. Joint solves
     # of seeds 47-48: at most 14 (median 5.7) where healthy; 271 and 733 where degenerate
-    joint_slow_iteration: float | None = None
+    joint_slow_iteration: float | None = 100.0
     # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
     # (IPOPT's L-BFGS: no second derivatives, no inertia corrections)
     joint_hessian: str = "exact"  # limited-memory: slower on 3 of 4 tuning lots (parking_4v 24.1 s against 16.6 s)
-    halfplane_corners: float | None = None  # m: half-plane terms keep the body corners this near the nearest
+    halfplane_corners: float | None = 1.0  # m: half-plane terms keep the body corners this near the nearest
     # "halfplane_fixed": re-solves of a clean joint solution with its own directions (parking_4v: trajectories
     # 19.5 s long instead of 20.7 s, OBCA 19.0 s, for 10 s more solving)
     halfplane_refits: int = 0

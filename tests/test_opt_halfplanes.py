@@ -87,8 +87,8 @@ def test_a_halfplane_block_keeps_the_body_clear_of_the_obstacle(form):
 def test_two_cars_solve_and_verify_with_halfplane_blocks(form):
     s = load_strategies(DATA / "opt_2v_conflict.json")
     base = dict(degree=3, elements_per_step=2)
-    ref = solve(s, OptConfig(**base))
-    r = solve(s, OptConfig(**base, static_form=form))
+    ref = solve(s, OptConfig(**base, static_form="obca"))
+    r = solve(s, OptConfig(**base, static_form=form, halfplane_corners=None))
     assert r.status == "solved" and r.verification["passed"], r.verification
     joint = [st for st in r.stages if st.name == "joint"]
     ref_joint = [st for st in ref.stages if st.name == "joint"]

@@ -375,13 +375,13 @@ def test_a_failed_joint_stage_is_retried_from_the_sequential_stage(monkeypatch):
 
     monkeypatch.setattr(solve_mod, "build_joint", first_fails)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG))
+    r = solve(s, OptConfig(**CFG, static_fallback=None))  # the retry after a fallback form: its own test
     names = [rec.name for rec in r.stages]
     first_joint = names.index("joint")
     assert not r.stages[first_joint].success and "seq" in names[first_joint:]
     assert r.status == "solved" and r.stage in ("joint", "seq") and r.verified
     calls.clear()
-    off = solve(s, OptConfig(**CFG, joint_retry=False))  # off: no second way in
+    off = solve(s, OptConfig(**CFG, joint_retry=False, static_fallback=None))  # off: no second way in
     assert "seq" not in [rec.name for rec in off.stages] and off.status == "failed:joint"
 
 

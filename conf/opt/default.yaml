@@ -41,10 +41,10 @@ obstacle_corridor: 0.75   # m, a car whose OBCA solve failed: retried with the o
 refine_points: 16        # uniform block points per element the exact check finds violated
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
 joint_hessian: exact      # exact | limited-memory (IPOPT's L-BFGS) in the joint stage (measured: slower)
-static_form: obca         # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
-static_fallback: null     # where the joint stage fails with static_form's blocks: solved again with these from the same start (null = none)
-joint_slow_iteration: null  # ms per iteration per 1000 variables: a joint solve slower over 3 iterations is stopped as failed (null = no watch; the fallback form is never watched)
-halfplane_corners: null   # m, half-plane terms keep only the body corners this near the nearest (null = all four)
+static_form: halfplane_fixed  # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
+static_fallback: obca     # where the joint stage fails with static_form's blocks: solved again with these from the same start (null = none)
+joint_slow_iteration: 100  # ms per iteration per 1000 variables: a joint solve slower over 3 iterations is stopped as failed (null = no watch; the fallback form is never watched)
+halfplane_corners: 1.0    # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
 halfplane_margin: null    # m, half-plane blocks: the joint stage also takes every obstacle this near a warm start (null = obstacle_margin only)
 interval_gap: 0.6         # element units: blocks at consecutive points this close share one direction (null: every point alone)
