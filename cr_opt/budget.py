@@ -37,6 +37,10 @@ class Budget:
         self.interrupted: str | None = None  # the signal's name, once one arrived
         self._in_solver = False
 
+    def now(self) -> float:
+        """The budget's clock (monotonic seconds; the deadline is on it)."""
+        return self._clock()
+
     def elapsed(self) -> float:
         return self._clock() - self.start
 

@@ -274,3 +274,30 @@ def test_a_watched_solve_stops_when_its_iterations_are_too_slow_in_process_and_i
     assert prob.isolated()
     iso = prob.solve()
     assert (iso.status, iso.iterations) == (slow.status, slow.iterations)
+
+
+@pytest.mark.parametrize("isolate_above", [None, 0])
+def test_a_solve_that_would_overrun_its_deadline_stops_before_it_with_its_iterate(isolate_above):
+    """The budget's clock here moves 1 s at every reading in IPOPT's process (in an isolated solve the parent's
+    stays put, so only the child's watch can stop it). With less left than DEADLINE_SAFETY iterations, IPOPT is
+    asked to stop: the iterate and the iteration count come back, nothing is killed."""
+    import itertools
+    import os
+
+    from cr_opt.budget import Budget
+
+    plain = _rosenbrock_chain().build(OptConfig()).solve()
+    parent, ticks = os.getpid(), itertools.count()
+
+    def clock() -> float:
+        return float(next(ticks)) if isolate_above is None or os.getpid() != parent else 0.0
+
+    budget = Budget(30.0, clock=clock)
+    with nlp_mod.use_budget(budget):
+        prob = _rosenbrock_chain().build(OptConfig(isolate_above=isolate_above))
+    assert prob.isolated() == (isolate_above == 0)
+    sol = prob.solve()
+    assert sol.status == nlp_mod.STOPPED and not sol.success and not sol.killed
+    assert nlp_mod.SLOW_WINDOW < sol.iterations < 30 < plain.iterations
+    assert not np.allclose(sol.values["a"], -1.0)  # the iterate, not the start
+    assert np.isfinite(sol.objective) and sol.objective < 39 * 4  # f at the start (every a = -1): 39 terms of 4

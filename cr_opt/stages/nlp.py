@@ -27,6 +27,7 @@ INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
 SLOW = "Stopped_Slow_Iterations"  # a watched solve whose iterations got too slow (see NLP.build's ``slow``)
 SLOW_WINDOW = 3  # iterations the watch averages over
+DEADLINE_SAFETY = 2.0  # a watched solve stops when less time is left than this many of its slowest recent iterations
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
 
@@ -134,7 +135,8 @@ class NLP:
         warm_start_init_point, with small bound pushes and a small initial barrier parameter). Under
         :func:`use_budget`, IPOPT stops at the budget's deadline and a signal aborts the solve. ``slow``
         (ms per iteration per 1000 variables): where IPOPT's last ``SLOW_WINDOW`` iterations took longer than
-        that on average, it stops and the solve fails with the status ``SLOW``."""
+        that on average, it stops and the solve fails with the status ``SLOW``. Under a budget with a deadline,
+        every problem is watched for the deadline as well (see :class:`_Watch`)."""
         t0 = time.perf_counter()
         budget = _BUDGET.get()
         x = ca.vertcat(*self._x)
@@ -147,8 +149,10 @@ class NLP:
             opts["ipopt.hessian_approximation"] = "limited-memory"
         opts.update(_derivatives(x, self.f, self._g, g, hessian=exact))
         watch = None
-        if slow is not None:
-            watch = _SlowWatch(x.numel(), g.numel(), slow * 1e-6 * x.numel())
+        timed = budget is not None and math.isfinite(budget.deadline)
+        if slow is not None or timed:
+            watch = _Watch(x.numel(), g.numel(), None if slow is None else slow * 1e-6 * x.numel(),
+                           budget if timed else None)
             opts["iteration_callback"] = watch
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
@@ -164,16 +168,21 @@ class NLP:
         return prob
 
 
-class _SlowWatch(ca.Callback):
-    """IPOPT's iteration callback: asks it to stop once its last SLOW_WINDOW iterations averaged more than
-    ``limit`` seconds. A degenerate joint problem (its KKT regularisation at 1e14, MUMPS's workspace grown
-    256-fold) took 3.8 s an iteration where healthy ones of its size took under 0.1 s."""
+class _Watch(ca.Callback):
+    """IPOPT's iteration callback. It asks IPOPT to stop, and sets ``reason``:
+    - "slow": its last SLOW_WINDOW iterations averaged more than ``limit`` seconds. A degenerate joint problem
+      (its KKT regularisation at 1e14, MUMPS's workspace grown 256-fold) took 3.8 s an iteration where healthy
+      ones of its size took under 0.1 s;
+    - "deadline": less of ``budget`` is left than DEADLINE_SAFETY times its slowest recent iteration. IPOPT
+      then returns its iterate and iteration count; a stop at the deadline itself (a signal inside IPOPT, or
+      the isolated child killed inside a 70k-variable factorisation) loses both."""
 
-    def __init__(self, nx: int, ng: int, limit: float):
+    def __init__(self, nx: int, ng: int, limit: float | None, budget: Budget | None):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.limit = nx, ng, limit
+        self.nx, self.ng, self.limit, self.budget = nx, ng, limit, budget
         self.times: list[float] = []
-        self.construct("slow_watch", {})
+        self.reason: str | None = None
+        self.construct("watch", {})
 
     def get_n_in(self) -> int:
         return ca.nlpsol_n_out()
@@ -197,10 +206,20 @@ class _SlowWatch(ca.Callback):
             return ca.Sparsity.dense(self.ng)
         return ca.Sparsity(0, 0)
 
+    def reset(self) -> None:
+        self.times.clear()
+        self.reason = None
+
     def eval(self, arg):
         t = self.times
-        t.append(time.perf_counter())
-        return [1 if len(t) > SLOW_WINDOW and (t[-1] - t[-1 - SLOW_WINDOW]) / SLOW_WINDOW > self.limit else 0]
+        t.append(self.budget.now() if self.budget is not None else time.perf_counter())
+        if len(t) > SLOW_WINDOW:
+            window = np.diff(t[-1 - SLOW_WINDOW:])
+            if self.limit is not None and window.mean() > self.limit:
+                self.reason = "slow"
+            elif self.budget is not None and self.budget.deadline - t[-1] < DEADLINE_SAFETY * window.max():
+                self.reason = "deadline"
+        return [1 if self.reason else 0]
 
 
 def solver_options(config: OptConfig, warm: bool = False) -> dict:
@@ -312,7 +331,7 @@ class Problem:
     lam_g0: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     budget: Budget | None = field(repr=False, default=None)
     isolate_above: int | None = None  # OptConfig.isolate_above
-    watch: _SlowWatch | None = field(repr=False, default=None)  # NLP.build's ``slow`` watch, kept alive
+    watch: _Watch | None = field(repr=False, default=None)  # NLP.build's watch, kept alive
 
     @property
     def size(self) -> tuple[int, int]:
@@ -347,13 +366,14 @@ class Problem:
         return {k: x[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
 
     def _run(self) -> tuple:
-        """One IPOPT call: (x, f, g, lam_x, lam_g, return_status, success, iterations)."""
+        """One IPOPT call: (x, f, g, lam_x, lam_g, return_status, success, iterations, the watch's reason)."""
         r = self.solver(x0=self.x0, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
                         lam_x0=self.lam_x0, lam_g0=self.lam_g0)
         stats = self.solver.stats()
         return (np.asarray(r["x"]).ravel(), float(r["f"]), np.asarray(r["g"]).ravel(), np.asarray(r["lam_x"]).ravel(),
                 np.asarray(r["lam_g"]).ravel(), str(stats.get("return_status", "unknown")),
-                bool(stats.get("success", False)), int(stats.get("iter_count", 0)))
+                bool(stats.get("success", False)), int(stats.get("iter_count", 0)),
+                None if self.watch is None else self.watch.reason)
 
     def isolated(self) -> bool:
         """Whether this solve runs in a child process (see ``OptConfig.isolate_above``)."""
@@ -439,7 +459,7 @@ class Problem:
         budget = self.budget
         killed = False
         if self.watch is not None:
-            self.watch.times.clear()
+            self.watch.reset()
         try:
             if budget is not None and budget.reason:
                 raise SolverInterrupt(budget.reason)
@@ -453,10 +473,12 @@ class Problem:
                     if budget.reason:  # a stop that came before the handler could raise
                         raise SolverInterrupt(budget.reason)
                     out = self._run()
-            x, f, g, lx, lg, status, success, iters = out
+            x, f, g, lx, lg, status, success, iters, stopped_by = out
             if budget is not None and (budget.reason or status == "Maximum_WallTime_Exceeded"):
                 status, success = STOPPED, False
-            elif self.watch is not None and status == "User_Requested_Stop":
+            elif status == "User_Requested_Stop" and stopped_by == "deadline":
+                status, success = STOPPED, False
+            elif status == "User_Requested_Stop" and stopped_by == "slow":
                 status, success = SLOW, False
             viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
