@@ -151,8 +151,7 @@ class NLP:
         watch = None
         timed = budget is not None and math.isfinite(budget.deadline)
         if slow is not None or timed:
-            watch = _Watch(x.numel(), g.numel(), None if slow is None else slow * 1e-6 * x.numel(),
-                           budget if timed else None)
+            watch = _Watch(None if slow is None else slow * 1e-6 * x.numel(), budget if timed else None)
             opts["iteration_callback"] = watch
         solver = ca.nlpsol(self.name, "ipopt", {"x": x, "f": self.f, "g": g}, opts)
 
@@ -175,11 +174,12 @@ class _Watch(ca.Callback):
       ones of its size took under 0.1 s;
     - "deadline": less of ``budget`` is left than DEADLINE_SAFETY times its slowest recent iteration. IPOPT
       then returns its iterate and iteration count; a stop at the deadline itself (a signal inside IPOPT, or
-      the isolated child killed inside a 70k-variable factorisation) loses both."""
+      the isolated child killed inside a 70k-variable factorisation) loses both.
+    It reads only the clock, so it takes none of IPOPT's vectors (every input is empty)."""
 
-    def __init__(self, nx: int, ng: int, limit: float | None, budget: Budget | None):
+    def __init__(self, limit: float | None, budget: Budget | None):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.limit, self.budget = nx, ng, limit, budget
+        self.limit, self.budget = limit, budget
         self.times: list[float] = []
         self.reason: str | None = None
         self.construct("watch", {})
@@ -197,13 +197,6 @@ class _Watch(ca.Callback):
         return "stop"
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        n = ca.nlpsol_out(i)
-        if n == "f":
-            return ca.Sparsity.scalar()
-        if n in ("x", "lam_x"):
-            return ca.Sparsity.dense(self.nx)
-        if n in ("g", "lam_g"):
-            return ca.Sparsity.dense(self.ng)
         return ca.Sparsity(0, 0)
 
     def reset(self) -> None:
