@@ -142,11 +142,12 @@ class OptConfig:
     # seed 49: 13 of 16 lots solved against 12, paired time median 0.90x. Without the watch (seed 48): 13
     # against 15, since two half-plane joint solves degenerated (3.8-4.1 s an iteration) and used the budget
     static_form: str = "halfplane_fixed"
-    # where the joint stage fails with static_form's blocks, it is solved again from the same start with these
-    # (None: no second form); the retries after it (joint_retry) keep the second form
-    static_fallback: str | None = "obca"
+    # where the joint stage fails with static_form's blocks, it is solved again from the same start with these:
+    # one form, or a list tried in turn (None: no other form); the retries after it (joint_retry) keep the last
+    # form tried. halfplane then obca against obca alone: see README, "The joint stage's static blocks"
+    static_fallback: str | list[str] | None = field(default_factory=lambda: ["halfplane", "obca"])
     # ms per iteration per 1000 variables: a joint solve whose last 3 iterations averaged slower is stopped and
-    # has failed (None: no watch). With static_fallback, the fallback form's solves are not watched. Joint solves
+    # has failed (None: no watch). With static_fallback, the last form tried is not watched. Joint solves
     # of seeds 47-48: at most 14 (median 5.7) where healthy; 271 and 733 where degenerate
     joint_slow_iteration: float | None = 100.0
     # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
@@ -260,7 +261,13 @@ class OptConfig:
         self.guided_retry = tuple(float(q) for q in r)
         choice("step_time", STEP_TIMES)
         choice("static_form", STATIC_FORMS)
-        if self.static_fallback is not None:
+        fb = self.static_fallback
+        if isinstance(fb, (list, tuple)):
+            if not fb or not all(isinstance(f, str) and f in STATIC_FORMS for f in fb):
+                raise OptConfigError("static_fallback", f"expected a form or a non-empty list of forms out of "
+                                     f"{list(STATIC_FORMS)}, got {fb!r}")
+            self.static_fallback = list(fb)
+        elif fb is not None:
             choice("static_fallback", STATIC_FORMS)
         pos_num("joint_slow_iteration", allow_none=True)
         choice("joint_hessian", HESSIANS)
@@ -313,6 +320,16 @@ class OptConfig:
         d["Ts_bounds"] = list(self.Ts_bounds)
         d["guided_retry"] = list(self.guided_retry)
         return d
+
+    def joint_forms(self) -> list[str]:
+        """The joint stage's static forms in the order they are tried: ``static_form``, then each
+        ``static_fallback`` form not tried before."""
+        fb = self.static_fallback
+        forms = [self.static_form]
+        for f in [fb] if isinstance(fb, str) else list(fb or ()):
+            if f not in forms:
+                forms.append(f)
+        return forms
 
     def hessian(self, problem: str) -> str:
         """The Hessian choice for an NLP by its name: ``joint_hessian`` for ``joint``; every other is exact."""

@@ -448,17 +448,22 @@ def _stages(run: _Run) -> bool:
     seq_clean = False
     if config.sequential and len(ids) > 1:
         seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
-    fallback = config.static_fallback if config.static_fallback != config.static_form else None
-    if fallback is None:
-        joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
-    else:  # the first form's rounds add blocks of their own: the second form starts from the same sets
-        joint_ok, status = _joint_stage(run, {i: Zc[i].copy() for i in ids}, {i: Uc[i].copy() for i in ids},
-                                        Ts0, dict(static_pts), dict(static_duals), sols)
-        if not joint_ok:
-            say(f"stage joint: {status} with {config.static_form} blocks; solving it again with {fallback} "
-                f"blocks from the same start")
-            config = run.config = replace(config, static_form=fallback, joint_slow_iteration=None)
+    forms = config.joint_forms()
+    joint_ok, status = False, "not run"
+    for n, form in enumerate(forms):
+        last = n == len(forms) - 1
+        if n:  # every form but the last is watched; a fallback form starts from the same sets as the first
+            say(f"stage joint: {status} with {forms[n - 1]} blocks; solving it again with {form} blocks from the "
+                f"same start")
+            config = run.config = replace(config, static_form=form,
+                                          joint_slow_iteration=config.joint_slow_iteration if not last else None)
+        if last:
             joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
+        else:  # its rounds add blocks of their own: the next form gets copies of the sets as they are now
+            joint_ok, status = _joint_stage(run, {i: Zc[i].copy() for i in ids}, {i: Uc[i].copy() for i in ids},
+                                            Ts0, dict(static_pts), dict(static_duals), sols)
+        if joint_ok:
+            break
     if not joint_ok and config.joint_retry and not config.sequential and len(ids) > 1:
         # from the single-car solutions the joint stage failed: start again from trajectories in which each
         # car keeps clear of the cars before it (less overlap, another way into the problem)

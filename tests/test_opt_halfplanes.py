@@ -166,12 +166,58 @@ def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallb
     assert r.stage != "joint"  # no joint round converged: the result is the sequential stage's, or older
 
 
+def test_fallback_forms_are_tried_in_turn_each_from_the_same_start(monkeypatch):
+    import cr_opt.solve as S
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    real = S.build_joint
+    starts = []
+
+    def build(scenario, guides, config, static_points, pair_points, init, *a, **k):  # both half-plane forms fail
+        starts.append((config.static_form, {i: z.copy() for i, z in init.Z.items()}, config.joint_slow_iteration))
+        prob = real(scenario, guides, config, static_points, pair_points, init, *a, **k)
+        if config.static_form != "obca":
+            solve_ = prob.solve
+
+            def failing():
+                sol = solve_()
+                sol.success, sol.status = False, "Infeasible_Problem_Detected"
+                return sol
+
+            prob.solve = failing
+        return prob
+
+    monkeypatch.setattr(S, "build_joint", build)
+    lines: list[str] = []
+    cfg = OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed",
+                    static_fallback=["halfplane", "obca"], joint_slow_iteration=100.0)
+    r = solve(s, cfg, progress=lines.append)
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert [st.extra["static_form"] for st in joint] == ["halfplane_fixed", "halfplane", "obca"]
+    assert not joint[0].success and not joint[1].success and joint[2].success
+    assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
+    assert any("with halfplane_fixed blocks; solving it again with halfplane blocks" in m for m in lines)
+    assert any("with halfplane blocks; solving it again with obca blocks" in m for m in lines)
+    # every form starts from the same trajectories; all but the last are watched
+    for _, Z, _ in starts[1:]:
+        assert all(np.array_equal(Z[i], starts[0][1][i]) for i in Z)
+    assert [w for _, _, w in starts] == [100.0, 100.0, None]
+
+
 def test_the_fallback_form_is_validated():
     from cr_opt.config import OptConfigError
 
     with pytest.raises(OptConfigError, match="static_fallback"):
         OptConfig(static_fallback="halfplanes").validate()
     OptConfig(static_fallback="obca").validate()
+    for bad in ([], ["halfplane", "obcaa"], [1]):
+        with pytest.raises(OptConfigError, match="static_fallback"):
+            OptConfig(static_fallback=bad).validate()
+    cfg = OptConfig(static_form="halfplane_fixed", static_fallback=("halfplane", "halfplane_fixed", "obca"))
+    cfg.validate()
+    assert cfg.joint_forms() == ["halfplane_fixed", "halfplane", "obca"]
+    assert OptConfig(static_form="obca", static_fallback="obca").joint_forms() == ["obca"]
+    assert OptConfig(static_fallback=None).joint_forms() == ["halfplane_fixed"]
 
 
 def test_a_watched_halfplane_joint_solve_that_is_too_slow_hands_over_to_the_fallback():

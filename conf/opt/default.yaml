@@ -42,7 +42,7 @@ refine_points: 16        # uniform block points per element the exact check find
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
 joint_hessian: exact      # exact | limited-memory (IPOPT's L-BFGS) in the joint stage (measured: slower)
 static_form: halfplane_fixed  # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
-static_fallback: obca     # where the joint stage fails with static_form's blocks: solved again with these from the same start (null = none)
+static_fallback: [halfplane, obca]  # where the joint stage fails with static_form's blocks: solved again with each of these in turn, from the same start (null = none)
 joint_slow_iteration: 100  # ms per iteration per 1000 variables: a joint solve slower over 3 iterations is stopped as failed (null = no watch; the fallback form is never watched)
 halfplane_corners: 1.0    # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
