@@ -129,6 +129,10 @@ class OptConfig:
     active_set_rounds: int = 5
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
     # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
+    # IPOPT iterations of such a re-solve from the checked solution (None: max_iter); where it stops short, the
+    # car is solved again from its start path. Over seeds 46-51, 144 converged re-solves took a median of 57
+    # iterations and three took 508-551; five failed ones ran 616-1000 (lot_s51_011: 1000 in 198 s)
+    obca_refine_max_iter: int | None = 400
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
@@ -214,6 +218,8 @@ class OptConfig:
         pos_int("mumps_mem_percent", 0)
         pos_int("active_set_rounds", 0)
         pos_int("obca_refine_rounds", 0)
+        if self.obca_refine_max_iter is not None:
+            pos_int("obca_refine_max_iter")
         pos_int("dense_check_points")
         if self.static_columns is not None:
             pos_int("static_columns")

@@ -8,7 +8,7 @@ duals, 6 joint OCP with the free step time, one shared Ts or, with ``step_time: 
 shared by the cars (re-solved while the exact check finds violations; with ``joint_window`` set, a
 horizon longer than ``joint_window + joint_overlap`` grid steps is solved a window of steps at a time,
 ``cr_opt.stages.windows``). With ``static_fallback`` set, a joint stage that fails with ``static_form``'s
-car-obstacle blocks is solved again from the same start with the fallback's. Where the joint stage fails
+car-obstacle blocks is solved again from the same start with each fallback form in turn. Where the joint stage fails
 it is tried again from the sequential stage, in
 which each car in turn keeps clear of the cars solved before it. A stage that fails is recorded and the
 next stage still starts from its iterate.
@@ -31,6 +31,7 @@ counts and the exact clearances.
 from __future__ import annotations
 
 import itertools
+import re
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -154,6 +155,7 @@ class _Run:
                 raise ValueError(f"strategies.vehicles[id={v.id}].states: {e}") from None
         self.ids = sorted(self.guides)
         self.stage = "bezier"  # the stage under way (set by check)
+        self.last_blame: str | None = None  # where the last failed joint solve broke its constraints
 
     def check(self, stage: str) -> None:
         """Stop here if the budget is spent; ``stage`` is the one a later stop names."""
@@ -410,7 +412,9 @@ def _stages(run: _Run) -> bool:
             duals = _refit(run, duals, changed, Z, i, static_pts[i])
             static_duals[i] = _refit(run, static_duals[i], changed, start_path(i), i, static_pts[i])
             free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
-            sol = _clear(build_obca(scenario, guides[i], cfg, Z, U, static_pts[i], duals, **free).solve(), config)
+            capped = (cfg if config.obca_refine_max_iter is None
+                      else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
+            sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, **free).solve(), config)
             rnd += 1
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
             if not sol.success and not restarted:  # it started inside the obstacle it met: from the start path
@@ -479,7 +483,49 @@ def _stages(run: _Run) -> bool:
                             f"stage's, on the common clock ({_clock_text(Ts0)})")
         say(f"stage joint: {run.warnings[-1]}")
         return True
+    if not joint_ok and run.last_blame:
+        run.warnings.append(f"the joint stage's last solve ended {run.last_blame}")
     return joint_ok
+
+
+CONTACTS_SHOWN = 3  # the closest contacts and the most violated other blocks that a failed joint solve names
+
+
+def _blame_iterate(run: _Run, guides: dict, sol: Solution, Z: dict, U: dict, step0: int = 0) -> None:
+    """Where a failed joint solve's last iterate breaks its constraints, in words, for its stage record
+    (``last_iterate``), the log and, should the joint stage fail, the result's warnings: the closest car-car
+    and car-obstacle contacts below d_min by the exact check (with their grid steps, counted from 1, plus
+    ``step0`` in a window), then the most violated blocks of other kinds (dynamics, strategy squares)."""
+    Ts = step_times_of(sol)
+    if sol.killed or not sol.iterations or not all(np.isfinite(v).all() for v in [Ts, *Z.values(), *U.values()]):
+        return  # only the warm start came back, or the iterate is not finite: nothing to say
+    config = run.config
+    E = config.elements_per_step
+    chk = dense_check(run.scenario, guides, Z, U, Ts, config, {}, {i: {} for i in guides})
+    words, contacts = [], []
+    for dist, kind, a, b, u in chk.contacts[:CONTACTS_SHOWN]:
+        step = step0 + int(u // E) + 1
+        contacts.append({"kind": kind, "car": a, ("other_car" if kind == "cars" else "obstacle"): b,
+                         "step": step, "distance": round(dist, 4)})
+        words.append(f"cars {a} and {b} {dist:.3f} m apart at grid step {step}" if kind == "cars" else
+                     f"car {a} {dist:.3f} m from obstacle {b} at grid step {step}")
+    other = sorted(((v, k) for k, v in sol.violations.items()
+                    if not re.fullmatch(r"c\d+(obs|hp).*|p\d+_\d+.*", k)), reverse=True)[:CONTACTS_SHOWN]
+    words += [f"{_block_words(k)} violated by {v:.2g}" for v, k in other]
+    run.records[-1].extra["last_iterate"] = {"contacts": contacts, "violated": {k: round(v, 6) for v, k in other}}
+    if not words:
+        words = [f"no contact below d_min ({config.d_min:g} m) and no block violated beyond 1e-6"]
+    run.last_blame = f"{sol.status} with {config.static_form} blocks; at its last iterate: " + "; ".join(words)
+    run.say(f"stage joint: {run.last_blame}")
+
+
+def _block_words(name: str) -> str:
+    """A car's constraint block by its name (``cr_opt.stages.car``), in words."""
+    m = re.fullmatch(r"c(\d+)(dyn|front_x|front_y)", name)
+    if m is None:
+        return f"block {name}"
+    what = {"dyn": "dynamics", "front_x": "front-axle squares (x)", "front_y": "front-axle squares (y)"}[m.group(2)]
+    return f"car {m.group(1)}'s {what}"
 
 
 def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static_duals: dict) -> bool:
@@ -618,6 +664,7 @@ def _joint_rounds(run: _Run, guides: dict, Zc: dict, Uc: dict, Ts0, static_pts: 
         Z = {i: sol.values[f"c{i}Z"] for i in ids}
         U = {i: sol.values[f"c{i}U"] for i in ids}
         if not sol.success:
+            _blame_iterate(run, guides, sol, Z, U, extra.get("window", (0,))[0])
             return keep_clean(f"ended {status}") if clean_out is not None else (False, status, out)
         Ts = step_times_of(sol)  # one, or one per grid step
         out = (Z, U, Ts)

@@ -127,6 +127,7 @@ def test_a_failed_refit_round_keeps_the_clean_round_before_it(monkeypatch):
     assert len(joint) == 2 and joint[0].success and not joint[1].success
     assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
     assert any("keeping the clean round before it" in m for m in lines)
+    assert "last_iterate" not in joint[1].extra  # a NaN iterate is not described
 
 
 def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallback_form(monkeypatch):

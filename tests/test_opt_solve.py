@@ -426,6 +426,30 @@ def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
         assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
 
 
+def test_the_exact_check_re_solve_is_capped_and_a_capped_one_restarts_from_the_start_path(monkeypatch):
+    # on a generated lot one such re-solve ran IPOPT's 1000 iterations in 198 s of a 300 s budget, where the
+    # restart from the start path then took 205; with obca_refine_max_iter the re-solve gives way early
+    import cr_opt.solve as solve_mod
+
+    real_build = solve_mod.build_obca
+    iters = []
+
+    def build(scenario, guide, cfg, *a, **kw):
+        iters.append(cfg.max_iter)
+        return real_build(scenario, guide, cfg, *a, **kw)
+
+    monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
+    monkeypatch.setattr(solve_mod, "build_obca", build)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2))
+    recs = [rec for rec in r.stages if rec.name == "obca"]
+    first = [k for k, rec in enumerate(recs) if rec.extra.get("refine") and not rec.extra.get("restart")][0]
+    assert recs[first].status == "Maximum_Iterations_Exceeded" and recs[first].iterations == 2
+    assert recs[first + 1].extra.get("restart") is True and recs[first + 1].iterations > 2  # not capped
+    assert iters[first] == 2 and iters[0] == OptConfig().max_iter
+    assert r.status == "solved" and r.verified
+
+
 def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_strategy(monkeypatch):
     # the warm start's blocks miss the slot walls a car drives between (no block is selected from the guided
     # path), and the car's first OBCA solve fails: its retries take the obstacles near each step's nominal

@@ -242,6 +242,41 @@ def test_exact_check_finds_a_planted_overlap_and_adds_tagged_points():
     assert set(again.new_pairs.get((0, 1, 8), [])).isdisjoint(us)  # existing points are not added twice
 
 
+def test_a_failed_joint_solve_names_where_its_last_iterate_breaks_the_constraints():
+    from cr_opt.budget import Budget
+    from cr_opt.result import StageRecord
+    from cr_opt.solve import _blame_iterate, _Run
+    from cr_opt.stages.nlp import Solution
+
+    s = load_strategies(DATA / "opt_2v_pass.json")
+    lines: list[str] = []
+    run = _Run(s, CFG, lines.append, Budget(None))
+    guides = run.guides
+    Z = {i: bezier_states(s.scenario, guides[i], CFG) for i in (0, 1)}
+    E = CFG.elements_per_step
+    U = {i: np.zeros((2, guides[i].K * E)) for i in (0, 1)}
+    Z[1] = Z[0].copy()
+    Z[1][1] += 1.0  # car 1 drives 1 m beside car 0 from the start: the bodies overlap at every step
+    values = {"Ts": np.full((1, guides[0].K), CFG.Ts_bar), **{f"c{i}Z": Z[i] for i in Z}, **{f"c{i}U": U[i] for i in U}}
+    sol = Solution("joint", "Infeasible_Problem_Detected", False, 42, 1.0, 0.0, values,
+                   violations={"c1dyn": 0.25, "p0_1_0dist0": 1.5, "c0front_y": 0.01, "c1obs2_0dist0": 0.7})
+    run.records.append(StageRecord("joint", sol.status, 42, success=False))
+    _blame_iterate(run, guides, sol, Z, U, step0=2)
+    last = run.records[-1].extra["last_iterate"]
+    (c,) = [c for c in last["contacts"] if c["kind"] == "cars"]
+    assert (c["car"], c["other_car"]) == (0, 1) and c["distance"] < 0
+    assert 3 <= c["step"] <= 2 + guides[0].K  # counted from 1, after the window's first step
+    assert last["violated"] == {"c1dyn": 0.25, "c0front_y": 0.01}  # the geometric blocks are the contacts' part
+    assert run.last_blame.startswith("Infeasible_Problem_Detected with halfplane_fixed blocks; at its last iterate: "
+                                     "cars 0 and 1 ")
+    assert "car 1's dynamics violated by 0.25" in run.last_blame and "car 0's front-axle squares (y)" in run.last_blame
+    assert any(m.startswith("stage joint: Infeasible_Problem_Detected") for m in lines)
+    killed = Solution("joint", "Stopped", False, 0, 1.0, 0.0, values, killed=True)
+    run.last_blame = None
+    _blame_iterate(run, guides, killed, Z, U)  # a killed solve has only its warm start: nothing to say
+    assert run.last_blame is None
+
+
 def test_corridor_selection_takes_the_obstacles_near_each_steps_nominal_poses():
     # car 1 of the 2-car conflict drives down a one-cell slot in steps 3-5: the slot's two walls are 0.7 m from
     # its nominal bodies there and 2 m or more before; another obstacle is 1.6-1.8 m from its first three poses

@@ -24,6 +24,7 @@ pair_margin: 1.5          # m, car-car blocks only where the warm start is close
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
+obca_refine_max_iter: 400  # IPOPT iterations of such a re-solve; past them the car is solved again from its start path (null = max_iter)
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_chain: true          # those retries start from the car's steps solved one after another (hard bounds)

@@ -10,7 +10,7 @@ gone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -253,6 +253,9 @@ class Check:
     new_static: dict[int, Points]
     min_pair: float
     min_static: float
+    # every car pair and car-obstacle pair closer than d_min - 1e-3 somewhere: (distance, "cars" | "obstacle",
+    # car, the other car or the obstacle, element coordinate u of its closest sample), closest first
+    contacts: list[tuple[float, str, int, int, float]] = field(default_factory=list)
 
     @property
     def clean(self) -> bool:
@@ -276,6 +279,7 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
 
     thr = config.d_min - VIOLATION_TOL
     cand_pairs: Points = {}
+    contacts: list[tuple[float, str, int, int, float]] = []
     min_pair = np.inf
     for (i, j) in pair_candidates(guides, Z, d):
         ext = pair_extent(guides[i], guides[j], n_elements(Z[i], d), n_elements(Z[j], d))
@@ -285,6 +289,9 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         u, dist = _refined(u, lambda q, i=i, j=j: polygon_distance(bodies(i, q), bodies(j, q)), thr)
         min_pair = min(min_pair, float(dist.min()))
         cand_pairs[(i, j)] = [ukey(q) for q in _violated(u, dist, thr, d, config.refine_points) if q > 0]
+        k = int(np.argmin(dist))
+        if dist[k] < thr:
+            contacts.append((float(dist[k]), "cars", i, j, float(u[k])))
     new_static: dict[int, Points] = {}
     min_static = np.inf
     for i in guides:
@@ -298,7 +305,10 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
                                polygon_distance(P, O))
             min_static = min(min_static, float(dist.min()))
             cand[m] = [ukey(q) for q in _violated(u, dist, thr, d, config.refine_points)]
+            k = int(np.argmin(dist))
+            if dist[k] < thr:
+                contacts.append((float(dist[k]), "obstacle", i, m, float(u[k])))
         add = new_points(static_points[i], cand, tag)
         if add:
             new_static[i] = add
-    return Check(new_points(pair_points, cand_pairs, tag), new_static, min_pair, min_static)
+    return Check(new_points(pair_points, cand_pairs, tag), new_static, min_pair, min_static, sorted(contacts))

@@ -27,6 +27,7 @@ INF = np.inf
 STOPPED = "Stopped_By_Budget"  # the status of a solve cut short by the time limit or a signal
 SLOW = "Stopped_Slow_Iterations"  # a watched solve whose iterations got too slow (see NLP.build's ``slow``)
 SLOW_WINDOW = 3  # iterations the watch averages over
+VIOLATED = 1e-6  # a constraint block violated by more than this at a solve's end is listed in Solution.violations
 DEADLINE_SAFETY = 2.0  # a watched solve stops when less time is left than this many of its slowest recent iterations
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
@@ -306,6 +307,8 @@ class Solution:
     lam_g: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by constraint block
     max_slack: float = 0.0  # the largest elastic slack (soft OBCA), set by the caller that checks it
     killed: bool = False  # an isolated solve killed after a stop: iterations unknown, values the warm start
+    # constraint block -> its largest violation at the returned point, for the blocks violated beyond 1e-6
+    violations: dict[str, float] = field(repr=False, default_factory=dict)
 
 
 @dataclass
@@ -473,7 +476,8 @@ class Problem:
                 status, success = STOPPED, False
             elif status == "User_Requested_Stop" and stopped_by == "slow":
                 status, success = SLOW, False
-            viol = float(max(np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)))
+            gap = np.maximum(self.lbg - g, g - self.ubg)
+            viol = float(max(np.max(gap, initial=0.0), 0.0))
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
             killed = isinstance(e, SolverKilled)
             status = STOPPED if budget is not None and budget.reason else f"error: {e}"[:200]
@@ -483,5 +487,11 @@ class Problem:
         secs = time.perf_counter() - t0
         lam_x = {k: lx[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
         lam_g = {k: lg[s:s + n] for k, (s, n) in self.gblocks.items()}
+        violations = {}
+        if not killed and np.isfinite(viol) and viol > VIOLATED:
+            for k, (s, n) in self.gblocks.items():
+                worst = float(np.max(gap[s:s + n], initial=0.0))
+                if worst > VIOLATED:
+                    violations[k] = worst
         return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol,
-                        self.build_seconds, self.size, lam_x, lam_g, killed=killed)
+                        self.build_seconds, self.size, lam_x, lam_g, killed=killed, violations=violations)
