@@ -130,14 +130,14 @@ def test_a_failed_refit_round_keeps_the_clean_round_before_it(monkeypatch):
     assert "last_iterate" not in joint[1].extra  # a NaN iterate is not described
 
 
-def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallback_form(monkeypatch):
-    import cr_opt.solve as S
+def _halfplanes_failing(real, starts: list | None = None):
+    """``build_joint`` whose half-plane problems all end infeasible; ``starts`` gets (form, the warm start's Z,
+    joint_slow_iteration) of every problem built."""
 
-    s = load_strategies(DATA / "opt_2v_conflict.json")
-    real = S.build_joint
-
-    def build(scenario, guides, config, *a, **k):  # every half-plane joint problem fails
-        prob = real(scenario, guides, config, *a, **k)
+    def build(scenario, guides, config, static_points, pair_points, init, *a, **k):
+        if starts is not None:
+            starts.append((config.static_form, {i: z.copy() for i, z in init.Z.items()}, config.joint_slow_iteration))
+        prob = real(scenario, guides, config, static_points, pair_points, init, *a, **k)
         if config.static_form != "obca":
             solve_ = prob.solve
 
@@ -149,7 +149,14 @@ def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallb
             prob.solve = failing
         return prob
 
-    monkeypatch.setattr(S, "build_joint", build)
+    return build
+
+
+def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallback_form(monkeypatch):
+    import cr_opt.solve as S
+
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    monkeypatch.setattr(S, "build_joint", _halfplanes_failing(S.build_joint))  # every half-plane problem fails
     base = dict(degree=3, elements_per_step=2, static_form="halfplane_fixed")
     lines: list[str] = []
     r = solve(s, OptConfig(**base, static_fallback="obca"), progress=lines.append)
@@ -171,24 +178,8 @@ def test_fallback_forms_are_tried_in_turn_each_from_the_same_start(monkeypatch):
     import cr_opt.solve as S
 
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    real = S.build_joint
-    starts = []
-
-    def build(scenario, guides, config, static_points, pair_points, init, *a, **k):  # both half-plane forms fail
-        starts.append((config.static_form, {i: z.copy() for i, z in init.Z.items()}, config.joint_slow_iteration))
-        prob = real(scenario, guides, config, static_points, pair_points, init, *a, **k)
-        if config.static_form != "obca":
-            solve_ = prob.solve
-
-            def failing():
-                sol = solve_()
-                sol.success, sol.status = False, "Infeasible_Problem_Detected"
-                return sol
-
-            prob.solve = failing
-        return prob
-
-    monkeypatch.setattr(S, "build_joint", build)
+    starts = []  # both half-plane forms fail
+    monkeypatch.setattr(S, "build_joint", _halfplanes_failing(S.build_joint, starts))
     lines: list[str] = []
     cfg = OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed",
                     static_fallback=["halfplane", "obca"], joint_slow_iteration=100.0)
