@@ -477,7 +477,7 @@ class Problem:
             elif status == "User_Requested_Stop" and stopped_by == "slow":
                 status, success = SLOW, False
             gap = np.maximum(self.lbg - g, g - self.ubg)
-            viol = float(max(np.max(gap, initial=0.0), 0.0))
+            viol = float(np.max(gap, initial=0.0))
         except (RuntimeError, SolverInterrupt) as e:  # an evaluation error inside IPOPT, or a stop
             killed = isinstance(e, SolverKilled)
             status = STOPPED if budget is not None and budget.reason else f"error: {e}"[:200]
