@@ -223,6 +223,8 @@ def solve(strategies: Strategies, config: OptConfig | None = None, progress: Pro
         status = "solved"
     else:
         status = "failed:joint"
+    if status != "solved" and run.last_blame:  # a failed or a stopped solve: where the joint stage last broke down
+        run.warnings.append(f"the joint stage's last failed solve ended {run.last_blame}")
     return _finish(run, status, time.perf_counter() - t0)
 
 
@@ -483,8 +485,6 @@ def _stages(run: _Run) -> bool:
                             f"stage's, on the common clock ({_clock_text(Ts0)})")
         say(f"stage joint: {run.warnings[-1]}")
         return True
-    if not joint_ok and run.last_blame:
-        run.warnings.append(f"the joint stage's last solve ended {run.last_blame}")
     return joint_ok
 
 
@@ -493,7 +493,7 @@ CONTACTS_SHOWN = 3  # the closest contacts and the most violated other blocks th
 
 def _blame_iterate(run: _Run, guides: dict, sol: Solution, Z: dict, U: dict, step0: int = 0) -> None:
     """Where a failed joint solve's last iterate breaks its constraints, in words, for its stage record
-    (``last_iterate``), the log and, should the joint stage fail, the result's warnings: the closest car-car
+    (``last_iterate``), the log and, should the solve end unsolved, the result's warnings: the closest car-car
     and car-obstacle contacts below d_min by the exact check (with their grid steps, counted from 1, plus
     ``step0`` in a window), then the most violated blocks of other kinds (dynamics, strategy squares)."""
     Ts = step_times_of(sol)

@@ -172,6 +172,10 @@ def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallb
     assert all(st.extra["static_form"] == "halfplane_fixed" and not st.success for st in joint)
     assert any(st.name == "seq" for st in r.stages)
     assert r.stage != "joint"  # no joint round converged: the result is the sequential stage's, or older
+    # the result says where the last failed joint solve broke down (its iterate converged: only a tiny residual)
+    assert r.status == "failed:joint"
+    assert [w for w in r.warnings if w.startswith("the joint stage's last failed solve ended "
+                                                  "Infeasible_Problem_Detected with halfplane_fixed blocks")]
 
 
 def test_fallback_forms_are_tried_in_turn_each_from_the_same_start(monkeypatch):
