@@ -307,7 +307,7 @@ class Solution:
     lam_g: dict[str, np.ndarray] = field(repr=False, default_factory=dict)  # by constraint block
     max_slack: float = 0.0  # the largest elastic slack (soft OBCA), set by the caller that checks it
     killed: bool = False  # an isolated solve killed after a stop: iterations unknown, values the warm start
-    # constraint block -> its largest violation at the returned point, for the blocks violated beyond 1e-6
+    # a failed solve's constraint blocks violated beyond 1e-6 at the returned point -> the largest violation
     violations: dict[str, float] = field(repr=False, default_factory=dict)
 
 
@@ -488,7 +488,7 @@ class Problem:
         lam_x = {k: lx[s:s + sh[0] * sh[1]].reshape(sh, order="F") for k, (s, sh) in self.blocks.items()}
         lam_g = {k: lg[s:s + n] for k, (s, n) in self.gblocks.items()}
         violations = {}
-        if not killed and np.isfinite(viol) and viol > VIOLATED:
+        if not success and not killed and np.isfinite(viol) and viol > VIOLATED:  # only failed solves are described
             for k, (s, n) in self.gblocks.items():
                 worst = float(np.max(gap[s:s + n], initial=0.0))
                 if worst > VIOLATED:
