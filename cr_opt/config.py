@@ -129,10 +129,15 @@ class OptConfig:
     active_set_rounds: int = 5
     obca_refine_rounds: int = 1  # exact-check re-solves of a converged single-car OBCA stage (0: none; more rounds
     # started inside an obstacle and made a generated lot worse: 122 s re-solves, then timeout:joint)
-    # IPOPT iterations of such a re-solve from the checked solution (None: max_iter); where it stops short, the
-    # car is solved again from its start path. Over seeds 46-51, 144 converged re-solves took a median of 57
+    # IPOPT iterations of such a re-solve from the checked solution (None: max_iter); where it stops short, it has
+    # failed (see obca_refine_restart). Over seeds 46-51, 144 converged re-solves took a median of 57
     # iterations and three took 508-551; five failed ones ran 616-1000 (lot_s51_011: 1000 in 198 s)
     obca_refine_max_iter: int | None = 400
+    # where that re-solve fails: True, the car is solved again once from its start path with the added points;
+    # False, the car has failed its first try, and its retries start from its steps solved one after another.
+    # False with joint_handover_iter 150, paired on 9 tuning lots of seeds 51-52: median 0.85x (0.63-1.49; the
+    # 1.49 capped the middle fallback form, which no longer is); lot_s52_001 185.7 s -> 121.6 s
+    obca_refine_restart: bool = False
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
@@ -146,6 +151,8 @@ class OptConfig:
     # seed 49: 13 of 16 lots solved against 12, paired time median 0.90x. Without the watch (seed 48): 13
     # against 15, since two half-plane joint solves degenerated (3.8-4.1 s an iteration) and used the budget
     static_form: str = "halfplane_fixed"
+    # the single-car OBCA stages' car-obstacle blocks, out of the same forms (the paper's: "obca")
+    obca_form: str = "obca"
     # where the joint stage fails with static_form's blocks, it is solved again from the same start with these:
     # one form, or a list tried in turn (None: no other form); the retries after it (joint_retry) keep the last
     # form tried. halfplane then obca against obca alone: see README, "The joint stage's static blocks"
@@ -154,6 +161,9 @@ class OptConfig:
     # has failed (None: no watch). With static_fallback, the last form tried is not watched. Joint solves
     # of seeds 47-48: at most 14 (median 5.7) where healthy; 271 and 733 where degenerate
     joint_slow_iteration: float | None = 100.0
+    # IPOPT iterations of a joint solve in the first form, where a fallback follows (None: max_iter); past them the
+    # next form takes over. Fixed-direction rounds that converged on seeds 50-52 took 26-144; failed ones 105-339
+    joint_handover_iter: int | None = 150
     # IPOPT's Hessian of the Lagrangian in the joint stage: "exact" (built block by block) | "limited-memory"
     # (IPOPT's L-BFGS: no second derivatives, no inertia corrections)
     joint_hessian: str = "exact"  # limited-memory: slower on 3 of 4 tuning lots (parking_4v 24.1 s against 16.6 s)
@@ -267,6 +277,7 @@ class OptConfig:
         self.guided_retry = tuple(float(q) for q in r)
         choice("step_time", STEP_TIMES)
         choice("static_form", STATIC_FORMS)
+        choice("obca_form", STATIC_FORMS)
         fb = self.static_fallback
         if isinstance(fb, (list, tuple)):
             if not fb or not all(isinstance(f, str) and f in STATIC_FORMS for f in fb):
@@ -276,6 +287,8 @@ class OptConfig:
         elif fb is not None:
             choice("static_fallback", STATIC_FORMS)
         pos_num("joint_slow_iteration", allow_none=True)
+        if self.joint_handover_iter is not None:
+            pos_int("joint_handover_iter", 1)
         choice("joint_hessian", HESSIANS)
         choice("cost", COSTS)
         choice("final", FINALS)
@@ -287,6 +300,7 @@ class OptConfig:
         flag("active_set")
         flag("joint_multipliers")
         flag("obca_retry")
+        flag("obca_refine_restart")
         flag("step_chain")
         flag("sequential")
         flag("joint_retry")

@@ -330,12 +330,21 @@ def _stages(run: _Run) -> bool:
                                   config.elements_per_step, config.obstacle_corridor, tag=tag,
                                   per_element=config.static_columns)
 
+    # the single-car OBCA stages' static blocks have duals to fit only in the OBCA form (obca_form)
+    duals_on = config.obca_form == "obca"
+
+    def car_ws(Z: np.ndarray, points: Points, i: int) -> StaticDuals | None:
+        return _static_ws(run, Z, points, i) if duals_on else None
+
+    def car_refit(duals, changed: Points, Z: np.ndarray, i: int, points: Points) -> StaticDuals | None:
+        return _refit(run, duals, changed, Z, i, points) if duals_on else None
+
     static_pts: dict[int, Points] = {}
     static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
         run.check("hobca_dual")
         static_pts[i] = _static_points(scenario, Zg[i], config)
-        static_duals[i] = _static_ws(run, Zg[i], static_pts[i], i)
+        static_duals[i] = car_ws(Zg[i], static_pts[i], i)
 
     # 4. OBCA, per car; its optimal duals warm-start the joint stage. A car that fails is retried with the
     # longer steps it has not tried yet, from its guided path driven slower
@@ -370,16 +379,16 @@ def _stages(run: _Run) -> bool:
                 f"{config.Ts_bounds[1]:g} s")
             static_pts[i] = merge_points(_static_points(scenario, run.stitched[i], config, STITCH_TAG),
                                          corridor(i, run.stitched[i], STITCH_TAG))
-            static_duals[i] = _static_ws(run, run.stitched[i], static_pts[i], i)
+            static_duals[i] = car_ws(run.stitched[i], static_pts[i], i)
             if i in run.chained:  # clear of the obstacles at every point: no interval may read it as a cut
                 changed = _split_unclear(run, i, run.stitched[i], static_pts, always=True)
-                static_duals[i] = _refit(run, static_duals[i], changed, run.stitched[i], i, static_pts[i])
+                static_duals[i] = car_refit(static_duals[i], changed, run.stitched[i], i, static_pts[i])
         else:
             add = new_points(static_pts[i], {k[0]: us for k, us in corridor(i, Zg[i], CORRIDOR_TAG).items()},
                              tag=CORRIDOR_TAG)
             if add:
                 static_pts[i] = {**static_pts[i], **add}
-                static_duals[i] = _join(static_duals[i], _static_ws(run, Zg[i], add, i))
+                static_duals[i] = _join(static_duals[i], car_ws(Zg[i], add, i))
 
     def obca_retries(i: int) -> tuple[float, ...]:
         """The longer steps to retry a failed car with; with its steps found drivable alone at the slowest
@@ -405,21 +414,24 @@ def _stages(run: _Run) -> bool:
                 return sol
             say(f"stage obca car {i}: exact check adds {sum(map(len, add.values()))} static points "
                 f"(clearance {chk.min_static:.3f} m)")
-            duals = _join(static_duals_from(sol, f"c{i}", static_pts[i]), _static_ws(run, Z, add, i))
+            duals = _join((static_duals_from(sol, f"c{i}", static_pts[i]) if duals_on else None), car_ws(Z, add, i))
             static_pts[i] = {**static_pts[i], **add}
             # the points stay for the car's retries, which start from start_path: their duals there too
             # (without them IPOPT started 0.05-duals below dual_norm_min: 70 iterations in 258 s on a lot)
-            static_duals[i] = _join(static_duals[i], _static_ws(run, start_path(i), add, i))
+            static_duals[i] = _join(static_duals[i], car_ws(start_path(i), add, i))
             changed = _split_unclear(run, i, Z, static_pts)
-            duals = _refit(run, duals, changed, Z, i, static_pts[i])
-            static_duals[i] = _refit(run, static_duals[i], changed, start_path(i), i, static_pts[i])
+            duals = car_refit(duals, changed, Z, i, static_pts[i])
+            static_duals[i] = car_refit(static_duals[i], changed, start_path(i), i, static_pts[i])
             free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
             capped = (cfg if config.obca_refine_max_iter is None
                       else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
+            if not duals_on:  # half-plane blocks: directions from the start path where the solution is inside
+                free["clear"] = start_path(i)
             sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, **free).solve(), config)
             rnd += 1
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
-            if not sol.success and not restarted:  # it started inside the obstacle it met: from the start path
+            # it started inside the obstacle it met: from the start path (obca_refine_restart)
+            if not sol.success and not restarted and config.obca_refine_restart:
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
                     f"path, with the added points")
                 sol = _clear(obca_problem(i, cfg).solve(), config)
@@ -427,6 +439,8 @@ def _stages(run: _Run) -> bool:
                 # that solve went its own way from the start path (on a lot: 0.84 m into a wall that its
                 # blocks missed), so it gets an exact check of its own; a second restart is not tried
                 restarted, rounds = True, max(rounds, rnd + 1)
+            elif not sol.success:
+                say(f"stage obca car {i}: the re-solve from the checked solution failed; the car's try has failed")
             if not sol.success:
                 return sol
         return sol
@@ -437,13 +451,13 @@ def _stages(run: _Run) -> bool:
     _blame_steps(run, [i for i in ids if not sols[i].success], "obca", obstacles=True,
                  Z=Zo, Ts={i: car_cfg[i].Ts_bar for i in ids})
     for i in ids:
-        static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i])
+        static_duals[i] = static_duals_from(sols[i], f"c{i}", static_pts[i]) if duals_on else None
         if config.obstacle_margin is not None:  # the OBCA stage moved the car: extend the pruned set
             more = _static_points(scenario, Zo[i], config)
             add = new_points(static_pts[i], {k[0]: us for k, us in more.items()}, tag=1)
             if add:
                 static_pts[i] = {**static_pts[i], **add}
-                static_duals[i] = _join(static_duals[i], _static_ws(run, Zo[i], add, i))
+                static_duals[i] = _join(static_duals[i], car_ws(Zo[i], add, i))
 
     # 5-6. the common step time, the car-car duals and the joint stage (see _joint_stage); the sequential
     # stage first where it is on, else where the joint stage fails from the single-car solutions
@@ -454,15 +468,23 @@ def _stages(run: _Run) -> bool:
     seq_clean = False
     if config.sequential and len(ids) > 1:
         seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
-    forms = config.joint_forms()
+    forms, base = config.joint_forms(), config
     joint_ok, status = False, "not run"
     for n, form in enumerate(forms):
         last = n == len(forms) - 1
-        if n:  # every form but the last is watched; a fallback form starts from the same sets as the first
+        if form == "obca" and not duals_on:  # the single-car stages left no duals: fit them at the joint start
+            for i in ids:
+                static_duals[i] = _static_ws(run, Zc[i], static_pts[i], i)
+            duals_on = True
+        if n:  # a fallback form starts from the same sets as the first
             say(f"stage joint: {status} with {forms[n - 1]} blocks; solving it again with {form} blocks from the "
                 f"same start")
-            config = run.config = replace(config, static_form=form,
-                                          joint_slow_iteration=config.joint_slow_iteration if not last else None)
+        # every form but the last is watched; the first, where a fallback follows, is capped at
+        # joint_handover_iter iterations (a later one may need more: the free directions took 333 on a lot)
+        cap = base.joint_handover_iter if n == 0 and not last else None
+        config = run.config = replace(
+            base, static_form=form, joint_slow_iteration=None if last and n else base.joint_slow_iteration,
+            max_iter=base.max_iter if cap is None else min(base.max_iter, cap))
         if last:
             joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
         else:  # its rounds add blocks of their own: the next form gets copies of the sets as they are now

@@ -224,3 +224,23 @@ def test_a_watched_halfplane_joint_solve_that_is_too_slow_hands_over_to_the_fall
     assert joint[0].status == "Stopped_Slow_Iterations" and joint[0].extra["static_form"] == "halfplane_fixed"
     assert all(st.extra["static_form"] == "obca" for st in joint[1:]) and joint[1].success  # not watched
     assert r.status == "solved" and r.verification["passed"]
+
+
+def test_a_form_with_a_fallback_hands_over_after_joint_handover_iter_iterations():
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    base = dict(degree=3, elements_per_step=2, static_form="halfplane_fixed", joint_handover_iter=3)
+    r = solve(s, OptConfig(**base, static_fallback="halfplane"))
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert joint[0].extra["static_form"] == "halfplane_fixed"
+    assert joint[0].status == "Maximum_Iterations_Exceeded" and joint[0].iterations == 3
+    later = [st for st in joint if st.extra["static_form"] == "halfplane"]
+    assert later and later[0].iterations > 3  # the last form is not capped
+    assert r.status == "solved" and r.verification["passed"]
+    r = solve(s, OptConfig(**base, static_fallback=["halfplane", "obca"]))  # a middle form is not capped
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert [st.extra["static_form"] for st in joint][:2] == ["halfplane_fixed", "halfplane"]
+    assert joint[0].iterations == 3 and joint[1].success and joint[1].iterations > 3
+    assert "obca" not in [st.extra["static_form"] for st in joint] and r.status == "solved"
+    r = solve(s, OptConfig(**base, static_fallback=None))  # no fallback: the only form is not capped
+    joint = [st for st in r.stages if st.name == "joint"]
+    assert joint[0].success and joint[0].iterations > 3 and r.status == "solved"

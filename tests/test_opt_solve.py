@@ -441,12 +441,28 @@ def test_the_exact_check_re_solve_is_capped_and_a_capped_one_restarts_from_the_s
     monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
     monkeypatch.setattr(solve_mod, "build_obca", build)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2))
+    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2, obca_refine_restart=True))
     recs = [rec for rec in r.stages if rec.name == "obca"]
     first = [k for k, rec in enumerate(recs) if rec.extra.get("refine") and not rec.extra.get("restart")][0]
     assert recs[first].status == "Maximum_Iterations_Exceeded" and recs[first].iterations == 2
     assert recs[first + 1].extra.get("restart") is True and recs[first + 1].iterations > 2  # not capped
     assert iters[first] == 2 and iters[0] == OptConfig().max_iter
+    assert r.status == "solved" and r.verified
+
+
+def test_without_the_restart_a_failed_exact_check_re_solve_fails_the_try_and_the_car_is_retried(monkeypatch):
+    import cr_opt.solve as solve_mod
+
+    monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2, obca_refine_restart=False))
+    recs = [rec for rec in r.stages if rec.name == "obca"]
+    first = [k for k, rec in enumerate(recs) if rec.extra.get("refine")][0]
+    assert recs[first].status == "Maximum_Iterations_Exceeded"
+    assert not any(rec.extra.get("restart") for rec in recs)  # no solve from the start path
+    car = recs[first].vehicle
+    later = [rec for rec in recs[first + 1:] if rec.vehicle == car]
+    assert later and later[0].extra.get("retry") is True  # the failed try hands the car to its retries
     assert r.status == "solved" and r.verified
 
 
@@ -526,7 +542,7 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     monkeypatch.setattr(solve_mod, "build_obca", build)
     monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obstacle_corridor=None))
+    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, obca_refine_restart=True))
     assert failed
     car = failed[0]
     recs = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == car]
@@ -576,7 +592,8 @@ def test_a_restart_whose_own_exact_check_fails_fails_the_car(monkeypatch):
     monkeypatch.setattr(solve_mod, "build_obca", build)
     monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, step_check=None, obca_retry=False))
+    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, step_check=None, obca_retry=False,
+                           obca_refine_restart=True))
     assert target
     car = target[0]
     recs = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == car]

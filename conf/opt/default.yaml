@@ -24,7 +24,8 @@ pair_margin: 1.5          # m, car-car blocks only where the warm start is close
 active_set: true          # exact dense check after the joint solve, add violated points, re-solve
 active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
-obca_refine_max_iter: 400  # IPOPT iterations of such a re-solve; past them the car is solved again from its start path (null = max_iter)
+obca_refine_max_iter: 400  # IPOPT iterations of such a re-solve; past them it has failed (null = max_iter)
+obca_refine_restart: false  # where that re-solve fails: true, the car is solved once more from its start path; false, its try has failed (its retries start from its steps chained)
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_chain: true          # those retries start from the car's steps solved one after another (hard bounds)
@@ -43,8 +44,10 @@ refine_points: 16        # uniform block points per element the exact check find
 static_columns: null       # static blocks at this many collocation points of each element (null = all); the exact check adds the rest
 joint_hessian: exact      # exact | limited-memory (IPOPT's L-BFGS) in the joint stage (measured: slower)
 static_form: halfplane_fixed  # joint stage's car-obstacle blocks: obca (duals) | halfplane_fixed (beyond a supporting line, no duals) | halfplane (its direction free)
+obca_form: obca           # the single-car OBCA stages' car-obstacle blocks, out of the same forms (halfplane: no duals; measured, not kept)
 static_fallback: [halfplane, obca]  # where the joint stage fails with static_form's blocks: solved again with each of these in turn, from the same start (null = none)
 joint_slow_iteration: 100  # ms per iteration per 1000 variables: a joint solve slower over 3 iterations is stopped as failed (null = no watch; the fallback form is never watched)
+joint_handover_iter: 150  # IPOPT iterations of a joint solve in the first form, where a fallback follows; past them the next form takes over (null = max_iter)
 halfplane_corners: 1.0    # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions
 halfplane_margin: null    # m, half-plane blocks: the joint stage also takes every obstacle this near a warm start (null = obstacle_margin only)

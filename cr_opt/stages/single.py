@@ -16,6 +16,7 @@ from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario
 from cr_opt.stages.car import add_car, car_times
+from cr_opt.stages.halfplanes import add_static_halfplanes, halfplane_rows
 from cr_opt.stages.nlp import NLP, Problem
 from cr_opt.stages.obca import PairDuals, Points, StaticDuals, add_pair_obca, add_static_obca
 
@@ -62,7 +63,8 @@ def build_guided(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.
 def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.ndarray, U0: np.ndarray,
                points: dict[int, list[float]], duals: StaticDuals | None, others: dict[int, np.ndarray] | None = None,
                pair_points: Points | None = None, pair_duals: PairDuals | None = None,
-               pair_soft: float = 0.0, step_times=None, free_steps: bool = False) -> Problem:
+               pair_soft: float = 0.0, step_times=None, free_steps: bool = False,
+               clear: np.ndarray | None = None) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
     trajectory and the H-OBCA duals. With ``others`` (car id -> its fixed state matrix at the same step
     time) the car also keeps clear of those cars, at ``pair_points`` (keys (i, j, tag), one of i, j this
@@ -80,8 +82,17 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
         h = step_element_lengths(T, guide.K, E)
     car = add_car(nlp, scenario, guide, config, h, prefix(guide))
     d = config.d_min + config.clearance_margin
-    add_static_obca(nlp, prefix(guide), lambda us: states_at(car.Z, us, config.degree), scenario, points, d, duals,
-                    config.dual_reg, config.dual_norm_min, config.soft_obca, config.interval_gap)
+
+    def at(us):
+        return states_at(car.Z, us, config.degree)
+
+    if config.obca_form == "obca":
+        add_static_obca(nlp, prefix(guide), at, scenario, points, d, duals, config.dual_reg, config.dual_norm_min,
+                        config.soft_obca, config.interval_gap)
+    else:  # directions (free in their normal cones, or fixed) from the start path
+        add_static_halfplanes(nlp, prefix(guide), at, scenario, points, d,
+                              halfplane_rows(scenario, Z0, points, config.degree, config.obca_form == "halfplane",
+                                             config.halfplane_corners, clear, config.interval_gap))
     if others:
         fixed = {j: ca.DM(Z) for j, Z in others.items()}
 
