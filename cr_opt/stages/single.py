@@ -72,7 +72,9 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
     makes those car-car bounds elastic with that penalty. ``step_times`` (one per grid step, or one for all;
     default Ts_bar) fix how long each step lasts; with ``free_steps`` they are variables in Ts_bounds
     (``{prefix}T``) that start there, the single-car form of one step time per grid step: a slow step
-    (reversing out of a slot) no longer forces its pace on the car's other steps."""
+    (reversing out of a slot) no longer forces its pace on the car's other steps. ``config.obca_form`` other
+    than "obca" makes the static blocks half-planes (``cr_opt.stages.halfplanes``; ``duals`` unused), their
+    directions from Z0, or from ``clear`` where Z0's body is inside an obstacle."""
     nlp = NLP(f"obca_{guide.id}")
     E = config.elements_per_step
     T0 = np.full(guide.K, config.Ts_bar) if step_times is None else element_lengths(step_times, guide.K)
