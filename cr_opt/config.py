@@ -138,6 +138,12 @@ class OptConfig:
     # False with joint_handover_iter 150, paired on 9 tuning lots of seeds 51-52: median 0.85x (0.63-1.49; the
     # 1.49 capped the middle fallback form, which no longer is); lot_s52_001 185.7 s -> 121.6 s
     obca_refine_restart: bool = False
+    # a trust region in the single-car OBCA stage (cr_opt.stages.reach): at each column the body moves less than
+    # its start body's distance to the nearest obstacle without a block there; a solve that ends on that bound,
+    # or too close to an obstacle by the exact check, is solved again from its solution with the obstacles near
+    # it, up to obca_reach_rounds times
+    obca_reach: bool = False
+    obca_reach_rounds: int = 4
     obstacle_margin: float | None = 0.75  # 11 strategy sets: 0.5 took 1.5x the joint time (two needed 2 rounds)
     obstacle_corridor: float | None = 0.75  # m: a car whose OBCA solve failed is retried with the obstacles this
     # near its body at each step's nominal start or end pose too, at that step's points (None: no corridor)
@@ -161,6 +167,10 @@ class OptConfig:
     # has failed (None: no watch). With static_fallback, the last form tried is not watched. Joint solves
     # of seeds 47-48: at most 14 (median 5.7) where healthy; 271 and 733 where degenerate
     joint_slow_iteration: float | None = 100.0
+    # the same watch on the single-car OBCA solves (ms per iteration per 1000 variables; None: none). On 4 tuning
+    # lots healthy ones took 5-14; an exact-check re-solve took 52, 400 iterations in 157 s, and the lot ran out
+    # of time, where the car's chained steps then solved in 7 s
+    obca_slow_iteration: float | None = 30.0
     # IPOPT iterations of a joint solve in the first form, where a fallback follows (None: max_iter); past them the
     # next form takes over. Fixed-direction rounds that converged on seeds 50-52 took 26-144; failed ones 105-339
     joint_handover_iter: int | None = 150
@@ -287,6 +297,7 @@ class OptConfig:
         elif fb is not None:
             choice("static_fallback", STATIC_FORMS)
         pos_num("joint_slow_iteration", allow_none=True)
+        pos_num("obca_slow_iteration", allow_none=True)
         if self.joint_handover_iter is not None:
             pos_int("joint_handover_iter", 1)
         choice("joint_hessian", HESSIANS)
@@ -301,6 +312,8 @@ class OptConfig:
         flag("joint_multipliers")
         flag("obca_retry")
         flag("obca_refine_restart")
+        flag("obca_reach")
+        pos_int("obca_reach_rounds")
         flag("step_chain")
         flag("sequential")
         flag("joint_retry")

@@ -66,6 +66,7 @@ from cr_opt.stages.obca import (
     static_duals_from,
     static_selection,
 )
+from cr_opt.stages.reach import reach_active, reach_radii
 from cr_opt.stages.single import bezier_states, build_guided, build_obca, guess_inputs
 from cr_opt.stages.splits import changed_blocks, split_points, unclear_intervals
 from cr_opt.stages.steps import chain, check_steps, stitch
@@ -355,10 +356,29 @@ def _stages(run: _Run) -> bool:
         checked, those steps' own solutions stitched together (``stages.steps.stitch``)."""
         return run.stitched[i] if i in run.stitched else Zg[i]
 
+    reach_tags = itertools.count(REACH_TAG)  # a fresh tag for every set of blocks the trust regions add
+
+    def near_points(i: int, Z0: np.ndarray) -> Points:
+        """``obca_reach``: the obstacles near Z0 without blocks get them (in static_pts[i]); returns those."""
+        add = new_points(static_pts[i], {k[0]: us for k, us in _static_points(scenario, Z0, config).items()},
+                         tag=next(reach_tags))
+        if add:
+            static_pts[i] = {**static_pts[i], **add}
+        return add
+
+    def reach_of(i: int, Z0: np.ndarray) -> np.ndarray | None:
+        """Car i's trust region about its start Z0 (``obca_reach``), the obstacles near Z0 given blocks first."""
+        if not config.obca_reach:
+            return None
+        static_duals[i] = _join(static_duals[i], car_ws(Z0, near_points(i, Z0), i))
+        return reach_radii(scenario, Z0, static_pts[i], config.degree, config.d_min + config.clearance_margin)
+
     def obca_problem(i: int, cfg: OptConfig):
         if i in run.chained and per_step:  # a feasible start: each step at the slowest step time, as chained
+            reach = reach_of(i, run.stitched[i])
             return build_obca(scenario, guides[i], cfg, run.stitched[i], run.chained[i], static_pts[i],
-                              static_duals[i], step_times=np.full(guides[i].K, config.Ts_bounds[1]), free_steps=True)
+                              static_duals[i], step_times=np.full(guides[i].K, config.Ts_bounds[1]), free_steps=True,
+                              reach=reach)
         if i in run.chained:
             Z0, U0 = retimed(run.stitched[i], run.chained[i], config.Ts_bounds[1] / cfg.Ts_bar)
         elif i in run.stitched:
@@ -366,7 +386,8 @@ def _stages(run: _Run) -> bool:
             U0 = guess_inputs(Z0, cfg, cfg.Ts_bar / config.elements_per_step)
         else:
             Z0, U0 = retimed(Zg[i], Ug[i], guided_Ts[i] / cfg.Ts_bar)
-        return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i],
+        reach = reach_of(i, Z0)
+        return build_obca(scenario, guides[i], cfg, Z0, U0, static_pts[i], static_duals[i], reach=reach,
                           **({"free_steps": True} if per_step else {}))
 
     def blame_obca(i: int, sol: Solution, Ts: float) -> None:  # a step no body can drive: stop before retrying
@@ -400,9 +421,54 @@ def _stages(run: _Run) -> bool:
             return (slowest,)
         return (*config.guided_retry, slowest) if i in run.stitched else config.guided_retry
 
+    def refine_reach(i: int, sol: Solution, cfg: OptConfig) -> Solution:
+        """``obca_reach``: a converged solve that ends on its trust region, or that the exact check finds too
+        close to an obstacle, is solved again from its solution, with the obstacles near it and where it came
+        too close, in a trust region about it; up to ``obca_reach_rounds`` times."""
+        for rnd in range(config.obca_reach_rounds + 1):
+            Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
+            T = steps_of(i, sol, cfg)
+            chk = dense_check(scenario, {i: guides[i]}, {i: Z}, {i: U}, T if T.size else cfg.Ts_bar, config, {},
+                              {i: static_pts[i]}, tag=next(reach_tags))
+            add = chk.new_static.get(i) or {}
+            bound = reach_active(sol, f"c{i}Z", scenario.vehicle)
+            if not add and not bound:
+                return sol
+            if rnd == config.obca_reach_rounds:
+                say(f"stage obca car {i}: still {'on its trust region' if bound else 'too close to an obstacle'} "
+                    f"after {rnd} re-solves; the car's try has failed")
+                sol.success = False
+                return sol
+            why = [f"exact check adds {sum(map(len, add.values()))} static points (clearance "
+                   f"{chk.min_static:.3f} m)"] if add else []
+            why += ["it ends on its trust region"] if bound else []
+            say(f"stage obca car {i}: {'; '.join(why)}; solving again from there")
+            duals = static_duals_from(sol, f"c{i}", static_pts[i]) if duals_on else None
+            static_pts[i] = {**static_pts[i], **add}
+            add = {**add, **near_points(i, Z)}
+            # the new blocks' duals fitted at the solution, and at the start path for the car's retries
+            duals = _join(duals, car_ws(Z, add, i))
+            static_duals[i] = _join(static_duals[i], car_ws(start_path(i), add, i))
+            reach = reach_radii(scenario, Z, static_pts[i], config.degree, config.d_min + config.clearance_margin)
+            free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
+            capped = (cfg if config.obca_refine_max_iter is None
+                      else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
+            if not duals_on:
+                free["clear"] = start_path(i)
+            sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, reach=reach,
+                                    **free).solve(), config)
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, start_clearance=_finite(chk.min_static),
+                   **clock_extra(i, sol, cfg))
+            if not sol.success:
+                say(f"stage obca car {i}: the re-solve from its last solution failed; the car's try has failed")
+                return sol
+        return sol
+
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
         an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
+        if config.obca_reach:
+            return refine_reach(i, sol, cfg)
         rounds, rnd, restarted = (config.obca_refine_rounds if config.active_set else 0), 0, False
         while rnd < rounds:
             Z, U = sol.values[f"c{i}Z"], sol.values[f"c{i}U"]
@@ -429,7 +495,8 @@ def _stages(run: _Run) -> bool:
                 free["clear"] = start_path(i)
             sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, **free).solve(), config)
             rnd += 1
-            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, **clock_extra(i, sol, cfg))
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, start_clearance=_finite(chk.min_static),
+                   **clock_extra(i, sol, cfg))
             # it started inside the obstacle it met: from the start path (obca_refine_restart)
             if not sol.success and not restarted and config.obca_refine_restart:
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
@@ -734,6 +801,7 @@ SEQ_TAG = 20  # block tag of the static points that the sequential stage's moves
 CORRIDOR_TAG = 24  # block tag of the static points along a failed car's strategy (obstacle_corridor)
 STITCH_TAG = 25  # block tag of the static points around a car's stitched step-check path
 HALFPLANE_TAG = 26  # block tag of the static points that halfplane_margin adds in the joint stage
+REACH_TAG = 100  # first block tag of the static points that the OBCA stage's trust regions add (obca_reach)
 OBCA_TAG = 30  # block tags of the static points that the OBCA stage's exact check adds (one per round)
 SEQ_SOFT = 1000.0  # elastic car-car bounds in the sequential stage: it converges even where the fixed
 # trajectories of the earlier cars leave no room, to the least overlap, which still helps the joint stage

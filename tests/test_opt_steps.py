@@ -170,3 +170,39 @@ def test_chain_solves_a_step_again_with_the_one_before_where_it_cannot_start_fro
     last = [(ok, n) for k, ok, n in seen if k == g.K]
     assert [ok for ok, _ in last][:2] == [False, True]
     assert last[1][1] > last[0][1]  # the second solve is the longer piece (two steps)
+
+
+def test_chain_keeps_a_piece_clear_of_obstacles_it_was_not_given(monkeypatch):
+    # each solve of a piece finds blocks near its solution that it was not given (here: always a new set);
+    # a piece that keeps d_min from every obstacle at dense samples is kept all the same, and only then
+    import itertools
+
+    import cr_opt.stages.steps as steps
+
+    real, tags = steps.piece_points, itertools.count(900)
+    monkeypatch.setattr(steps, "piece_points", lambda sc, Z, cfg: {**real(sc, Z, cfg), (0, next(tags)): [0.0]})
+    s = _strategies(REVERSE_STRAIGHT)
+    guide = car_guide(s.scenario, s.states[0], 0, CFG)
+    verdicts = _verdicts(REVERSE_STRAIGHT, obstacles=True)
+    out = steps.chain(s.scenario, guide, verdicts, CFG)
+    assert out is not None
+    assert steps.clear_of_obstacles(s.scenario, out[0], CFG)
+    monkeypatch.setattr(steps, "clear_of_obstacles", lambda *a: False)
+    assert steps.chain(s.scenario, guide, verdicts, CFG) is None
+
+
+def test_clear_of_obstacles_tells_a_clear_path_from_one_into_a_wall():
+    import numpy as np
+
+    from cr_opt.stages.steps import clear_of_obstacles
+
+    s = _strategies(REVERSE_STRAIGHT)
+    sc = s.scenario
+    cfg = OptConfig(degree=1, elements_per_step=1)
+    # the rear axle in the aisle, heading +x, at both ends of one element; and a path whose middle is in a wall
+    y = 2.5 * (len(MAP) - 2)  # the aisle's centre line (its rows span y 7.5-12.5)
+    clear = np.array([[6.0, 8.0], [y, y], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    assert clear_of_obstacles(sc, clear, cfg)
+    cut = clear.copy()
+    cut[1] = [y, y - 4.0]  # the second column in the walls below the aisle
+    assert not clear_of_obstacles(sc, cut, cfg)

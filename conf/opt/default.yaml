@@ -26,6 +26,8 @@ active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
 obca_refine_max_iter: 400  # IPOPT iterations of such a re-solve; past them it has failed (null = max_iter)
 obca_refine_restart: false  # where that re-solve fails: true, the car is solved once more from its start path; false, its try has failed (its retries start from its steps chained)
+obca_reach: false  # a trust region in the single-car OBCA stage: the body moves less than its distance to the nearest obstacle without blocks (measured, off)
+obca_reach_rounds: 4  # re-solves of a car that ends on its trust region or too close to an obstacle
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
 obca_retry: true          # retry a failed OBCA car with the guided_retry steps it has not tried
 step_chain: true          # those retries start from the car's steps solved one after another (hard bounds)
@@ -47,6 +49,7 @@ static_form: halfplane_fixed  # joint stage's car-obstacle blocks: obca (duals) 
 obca_form: obca           # the single-car OBCA stages' car-obstacle blocks, out of the same forms (halfplane: no duals; measured, not kept)
 static_fallback: [halfplane, obca]  # where the joint stage fails with static_form's blocks: solved again with each of these in turn, from the same start (null = none)
 joint_slow_iteration: 100  # ms per iteration per 1000 variables: a joint solve slower over 3 iterations is stopped as failed (null = no watch; the fallback form is never watched)
+obca_slow_iteration: 30  # the same watch on the single-car OBCA solves (null = none)
 joint_handover_iter: 150  # IPOPT iterations of a joint solve in the first form, where a fallback follows; past them the next form takes over (null = max_iter)
 halfplane_corners: 1.0    # m, half-plane terms keep only the body corners this near the nearest (null = all four)
 halfplane_refits: 0       # halfplane_fixed: re-solves of a clean joint solution with its own directions

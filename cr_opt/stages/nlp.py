@@ -309,6 +309,7 @@ class Solution:
     killed: bool = False  # an isolated solve killed after a stop: iterations unknown, values the warm start
     # a failed solve's constraint blocks violated beyond 1e-6 at the returned point -> the largest violation
     violations: dict[str, float] = field(repr=False, default_factory=dict)
+    meta: dict = field(repr=False, default_factory=dict)  # the builder's notes on its problem (Problem.meta)
 
 
 @dataclass
@@ -328,6 +329,7 @@ class Problem:
     budget: Budget | None = field(repr=False, default=None)
     isolate_above: int | None = None  # OptConfig.isolate_above
     watch: _Watch | None = field(repr=False, default=None)  # NLP.build's watch, kept alive
+    meta: dict = field(repr=False, default_factory=dict)  # a stage builder's notes, passed on to each Solution
 
     @property
     def size(self) -> tuple[int, int]:
@@ -494,4 +496,5 @@ class Problem:
                 if worst > VIOLATED:
                     violations[k] = worst
         return Solution(self.name, status, success, iters, secs, f, self.unpack(x), x, viol,
-                        self.build_seconds, self.size, lam_x, lam_g, killed=killed, violations=violations)
+                        self.build_seconds, self.size, lam_x, lam_g, killed=killed, violations=violations,
+                        meta=self.meta)

@@ -19,6 +19,7 @@ from cr_opt.stages.car import add_car, car_times
 from cr_opt.stages.halfplanes import add_static_halfplanes, halfplane_rows
 from cr_opt.stages.nlp import NLP, Problem
 from cr_opt.stages.obca import PairDuals, Points, StaticDuals, add_pair_obca, add_static_obca
+from cr_opt.stages.reach import add_reach
 
 
 def prefix(guide: CarGuide) -> str:
@@ -64,7 +65,7 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
                points: dict[int, list[float]], duals: StaticDuals | None, others: dict[int, np.ndarray] | None = None,
                pair_points: Points | None = None, pair_duals: PairDuals | None = None,
                pair_soft: float = 0.0, step_times=None, free_steps: bool = False,
-               clear: np.ndarray | None = None) -> Problem:
+               clear: np.ndarray | None = None, reach: np.ndarray | None = None) -> Problem:
     """Stage 4: stage 2 plus OBCA against the static obstacles at ``points``, warm-started from the guided
     trajectory and the H-OBCA duals. With ``others`` (car id -> its fixed state matrix at the same step
     time) the car also keeps clear of those cars, at ``pair_points`` (keys (i, j, tag), one of i, j this
@@ -74,7 +75,8 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
     (``{prefix}T``) that start there, the single-car form of one step time per grid step: a slow step
     (reversing out of a slot) no longer forces its pace on the car's other steps. ``config.obca_form`` other
     than "obca" makes the static blocks half-planes (``cr_opt.stages.halfplanes``; ``duals`` unused), their
-    directions from Z0, or from ``clear`` where Z0's body is inside an obstacle."""
+    directions from Z0, or from ``clear`` where Z0's body is inside an obstacle. ``reach`` (per column of Z0, m;
+    ``cr_opt.stages.reach``) bounds how far the body may move from Z0: not into an obstacle without blocks."""
     nlp = NLP(f"obca_{guide.id}")
     E = config.elements_per_step
     T0 = np.full(guide.K, config.Ts_bar) if step_times is None else element_lengths(step_times, guide.K)
@@ -103,7 +105,11 @@ def build_obca(scenario: Scenario, guide: CarGuide, config: OptConfig, Z0: np.nd
 
         add_pair_obca(nlp, pose_at, pair_points or {}, scenario, d, pair_duals, config.dual_reg, config.dual_norm_min,
                       pair_soft, config.interval_gap)
-    prob = nlp.build(config)
+    meta = {}
+    if reach is not None:
+        meta["reach"] = add_reach(nlp, car.Z, Z0, reach, scenario.vehicle, f"{prefix(guide)}reach")
+    prob = nlp.build(config, slow=config.obca_slow_iteration)
+    prob.meta = meta
     prob.set_initial(car.zname, Z0)
     prob.set_initial(car.uname, U0)
     return prob

@@ -35,6 +35,7 @@ from cr_opt.stages.obca import (
     add_static_obca,
     build_static_dual_ws,
     merge_points,
+    static_distances,
     static_duals_from,
     static_selection,
 )
@@ -181,6 +182,15 @@ def stitch(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], con
     return Z
 
 
+def clear_of_obstacles(scenario: Scenario, Z: np.ndarray, config: OptConfig) -> bool:
+    """Whether the body along Z keeps d_min from every obstacle, at ``dense_check_points`` samples per element."""
+    if not scenario.obstacles:
+        return True
+    N = (Z.shape[1] - 1) // config.degree
+    us = np.linspace(0.0, N, N * config.dense_check_points + 1)
+    return bool(static_distances(scenario, Z, us, config.degree).min() >= config.d_min)
+
+
 MAX_CHAIN_PIECE = 4  # grid steps: the longest piece chain solves at once when a step fails from the last's end
 CHAIN_CHECKS = 3  # solves of a piece, each with the blocks near the last solution added
 
@@ -223,7 +233,9 @@ def chain(scenario: Scenario, guide: CarGuide, verdicts: list[StepVerdict], conf
                     break
                 Z0 = sol.values[f"{prefix(guide)}Z"]
                 more = merge_points(pts, piece_points(scenario, Z0, cfg))
-                if more == pts:
+                # near obstacles it was not given is no fault where it keeps clear of them (seen: a 4-step
+                # piece that solved three times, nearer new walls each time, and the car's chain was lost)
+                if more == pts or clear_of_obstacles(scenario, Z0, config):
                     break
                 pts = more
             else:
