@@ -169,3 +169,17 @@ def test_quadrature_and_evaluation():
     assert np.allclose(uq[0], [1, 2, 3, 3])
     assert np.allclose(np.asarray(states_at(ca.DM(Z), tq / h, d)), zq)
     assert np.allclose(np.asarray(states_at(ca.DM(Z), column_u(N, d), d)), Z)
+
+
+def test_new_points_never_reuse_a_key_that_holds_blocks_already():
+    # a car's retry adds points with the same tag as its first try: merged with a dict update, a reused key
+    # would replace the first try's block (its points lost); the new block gets a key of its own
+    from cr_opt.stages.obca import TAG_STRIDE, new_points
+
+    points = {(3, 30): [0.5, 1.0], (4, 1): [2.0]}
+    add = new_points(points, {3: [1.0, 1.5], 4: [2.0], 5: [0.25]}, tag=30)
+    assert add == {(3, 30 + TAG_STRIDE): [1.5], (5, 30): [0.25]}  # obstacle 4 has its point already
+    merged = {**points, **add}
+    assert merged[(3, 30)] == [0.5, 1.0] and merged[(3, 30 + TAG_STRIDE)] == [1.5]
+    pairs = new_points({(0, 1, 3): [0.5]}, {(0, 1): [0.5, 0.75]}, tag=3)
+    assert pairs == {(0, 1, 3 + TAG_STRIDE): [0.75]}

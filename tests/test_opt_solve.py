@@ -237,9 +237,9 @@ def test_a_failed_obca_car_is_retried_with_a_longer_step(monkeypatch):
     real = solve_mod.build_obca
     seen = []
 
-    def flaky(scenario, guide, cfg, Z0, U0, points, duals):
+    def flaky(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         seen.append(cfg.Ts_bar)
-        return real(scenario, guide, replace(cfg, max_iter=1) if len(seen) == 1 else cfg, Z0, U0, points, duals)
+        return real(scenario, guide, replace(cfg, max_iter=1) if len(seen) == 1 else cfg, Z0, U0, points, duals, **kw)
 
     monkeypatch.setattr(solve_mod, "build_obca", flaky)
     s = load_strategies(DATA / "opt_1v_backout.json")
@@ -262,9 +262,10 @@ def test_a_car_failing_every_obca_start_is_retried_from_its_checked_steps(monkey
     real_build, real_stitch = solve_mod.build_obca, solve_mod.stitch
     seen, stitched = [], []
 
-    def flaky(scenario, guide, cfg, Z0, U0, points, duals):
+    def flaky(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         seen.append((cfg.Ts_bar, Z0.copy()))
-        return real_build(scenario, guide, replace(cfg, max_iter=1) if len(seen) < 4 else cfg, Z0, U0, points, duals)
+        return real_build(scenario, guide, replace(cfg, max_iter=1) if len(seen) < 4 else cfg, Z0, U0, points, duals,
+                          **kw)
 
     def keep(*a, **k):
         stitched.append(real_stitch(*a, **k))
@@ -328,10 +329,10 @@ def test_a_single_car_stage_result_has_one_clock(monkeypatch):
     real_build, real_joint = solve_mod.build_obca, solve_mod.build_joint
     first = []
 
-    def car0_retried(scenario, guide, cfg, Z0, U0, points, duals):
+    def car0_retried(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         first.append(guide.id)
         slow = guide.id == 0 and first.count(0) == 1
-        return real_build(scenario, guide, replace(cfg, max_iter=1) if slow else cfg, Z0, U0, points, duals)
+        return real_build(scenario, guide, replace(cfg, max_iter=1) if slow else cfg, Z0, U0, points, duals, **kw)
 
     monkeypatch.setattr(solve_mod, "build_obca", car0_retried)
     monkeypatch.setattr(solve_mod, "build_joint", lambda sc, g, config, *a, **k: real_joint(
@@ -479,9 +480,9 @@ def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_st
     nothing_first = _nothing_first(real_sel)
 
 
-    def build(scenario, guide, cfg, Z0, U0, points, duals):
+    def build(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         builds.append((guide.id, cfg.Ts_bar, {k: list(v) for k, v in points.items()}))
-        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
+        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals, **kw)
         if guide.id == 1 and not failed:  # car 1 drives down the slot
             failed.append(1)
             return _Failing(prob)
@@ -521,10 +522,10 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
 
     failed = []
 
-    def build(scenario, guide, cfg, Z0, U0, points, duals):
+    def build(scenario, guide, cfg, Z0, U0, points, duals, **kw):
         again = guide.id in builds  # the car's second build: the re-solve after its exact check
         builds.append(guide.id)
-        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals)
+        prob = real_build(scenario, guide, cfg, Z0, U0, points, duals, **kw)
         if again and not failed:
             failed.append(guide.id)
             return _Failing(prob)

@@ -122,14 +122,23 @@ def points_of(points: Points, target) -> set[float]:
     return {ukey(u) for k, us in points.items() if tuple(k[:n]) == t for u in us}
 
 
+TAG_STRIDE = 1000  # a tag whose key is taken already moves on by this much
+
+
 def new_points(points: Points, candidates: Points, tag: int) -> Points:
-    """The candidates (keyed by obstacle or pair) without a block yet, keyed with ``tag``."""
+    """The candidates (keyed by obstacle or pair) without a block yet, keyed with ``tag``; where that key is a
+    block of ``points`` already (a stage that adds points a second time: a car's retry after its first try),
+    with ``tag`` plus a multiple of TAG_STRIDE, since merging the returned blocks into ``points`` replaces a
+    block of the same key."""
     out = {}
     for target, us in candidates.items():
         have = points_of(points, target)
         add = sorted({ukey(u) for u in us} - have)
         if add:
-            out[(target, tag) if isinstance(target, int) else (*target, tag)] = add
+            t = tag
+            while (key := (target, t) if isinstance(target, int) else (*target, t)) in points:
+                t += TAG_STRIDE
+            out[key] = add
     return out
 
 
