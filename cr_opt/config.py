@@ -138,6 +138,11 @@ class OptConfig:
     # False with joint_handover_iter 150, paired on 9 tuning lots of seeds 51-52: median 0.85x (0.63-1.49; the
     # 1.49 capped the middle fallback form, which no longer is); lot_s52_001 185.7 s -> 121.6 s
     obca_refine_restart: bool = False
+    # m: the last re-solve is checked too; a car it leaves deeper than this inside an obstacle has failed its try
+    # (None: accepted as converged, the joint stage's own exact check left to find it). On 3 tuning lots where it
+    # acts: 1.68 m deep, the joint stage then took 11 rounds (167.0 s; failing the try: 47.6 s); 0.15 and 0.45 m
+    # the joint stage cleared, and failing those tries cost a lot its solve (188.1 s -> timeout)
+    obca_cut_limit: float | None = 0.5
     # a trust region in the single-car OBCA stage (cr_opt.stages.reach): at each column the body moves less than
     # its start body's distance to the nearest obstacle without a block there; a solve that ends on that bound,
     # or too close to an obstacle by the exact check, is solved again from its solution with the obstacles near
@@ -298,6 +303,7 @@ class OptConfig:
             choice("static_fallback", STATIC_FORMS)
         pos_num("joint_slow_iteration", allow_none=True)
         pos_num("obca_slow_iteration", allow_none=True)
+        pos_num("obca_cut_limit", allow_zero=True, allow_none=True)
         if self.joint_handover_iter is not None:
             pos_int("joint_handover_iter", 1)
         choice("joint_hessian", HESSIANS)

@@ -464,6 +464,19 @@ def _stages(run: _Run) -> bool:
                 return sol
         return sol
 
+    def _cut_check(i: int, sol: Solution, cfg: OptConfig) -> dict:
+        """The exact check of the last allowed re-solve (``obca_cut_limit``): a car left deeper than that
+        inside an obstacle has failed its try, so its retries follow (from there the joint stage failed in
+        every form). Returns the clearance for the stage record."""
+        if config.obca_cut_limit is None:
+            return {}
+        T = steps_of(i, sol, cfg)
+        chk = dense_check(scenario, {i: guides[i]}, {i: sol.values[f"c{i}Z"]}, {i: sol.values[f"c{i}U"]},
+                          T if T.size else cfg.Ts_bar, config, {}, {i: static_pts[i]}, tag=OBCA_TAG)
+        if chk.min_static < -config.obca_cut_limit:
+            sol.status, sol.success = INSIDE_OBSTACLE, False
+        return {"end_clearance": _finite(chk.min_static)}
+
     def refine_obca(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """The exact check of a converged OBCA solve, as in the joint stage: the pruned static blocks may miss
         an obstacle the car moved into; add points where it comes too close and re-solve from the solution."""
@@ -495,8 +508,12 @@ def _stages(run: _Run) -> bool:
                 free["clear"] = start_path(i)
             sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, **free).solve(), config)
             rnd += 1
-            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, start_clearance=_finite(chk.min_static),
+            end = _cut_check(i, sol, cfg) if sol.success and rnd == rounds else {}
+            record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, start_clearance=_finite(chk.min_static), **end,
                    **clock_extra(i, sol, cfg))
+            if sol.status == INSIDE_OBSTACLE:
+                say(f"stage obca car {i}: the last re-solve converged {-end['end_clearance']:.3f} m inside an "
+                    f"obstacle (obca_cut_limit {config.obca_cut_limit:g} m)")
             # it started inside the obstacle it met: from the start path (obca_refine_restart)
             if not sol.success and not restarted and config.obca_refine_restart:
                 say(f"stage obca car {i}: the re-solve from the checked solution failed; again from its start "
@@ -841,6 +858,7 @@ def _sequential(run: _Run, Z: dict, U: dict, Ts: float, static_pts: dict, static
     return ok
 
 
+INSIDE_OBSTACLE = "Inside_Obstacle"  # a converged single-car re-solve that the exact check finds cutting an obstacle
 NOT_CLEAR = "Not_Clear"  # an elastic OBCA solve that converged with slack left: no clear path at this Ts
 
 

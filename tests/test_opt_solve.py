@@ -1,6 +1,7 @@
 """End-to-end ``cr_opt.solve`` on small hand-written strategies (coarse collocation to stay fast)."""
 
 import math
+import sys
 from dataclasses import replace
 
 import casadi as ca
@@ -425,6 +426,47 @@ def test_the_obca_stage_is_checked_exactly_and_re_solved(monkeypatch):
     for vid in refined[:1]:
         tr = r.progressive["obca"][vid.vehicle]
         assert _clearance_static(s.scenario, tr, stride=2) >= OptConfig().d_min - 1e-3
+    # the last re-solve got the exact check too (obca_cut_limit), and its record says what it found
+    assert all(rec.extra["end_clearance"] >= OptConfig().d_min - 1e-3 for rec in refined)
+
+
+def test_a_last_re_solve_left_inside_an_obstacle_fails_the_try_and_the_car_is_retried(monkeypatch):
+    # on a generated lot the last allowed re-solve converged 1.36 m inside a wall and was accepted; from there
+    # every joint form failed. Here the exact check of that re-solve is made to report a 0.8-m cut.
+    import cr_opt.solve as solve_mod
+
+    real_check = solve_mod.dense_check
+    cuts = []
+
+    def check(*a, **kw):
+        chk = real_check(*a, **kw)
+        if sys._getframe(1).f_code.co_name == "_cut_check" and not cuts:
+            cuts.append(chk.min_static)
+            chk = replace(chk, min_static=-0.8)
+        return chk
+
+    monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
+    monkeypatch.setattr(solve_mod, "dense_check", check)
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG))
+    recs = [rec for rec in r.stages if rec.name == "obca"]
+    cut = [k for k, rec in enumerate(recs) if rec.status == solve_mod.INSIDE_OBSTACLE]
+    assert cuts and len(cut) == 1
+    assert recs[cut[0]].extra["refine"] == 1 and recs[cut[0]].extra["end_clearance"] == -0.8
+    assert not recs[cut[0]].success
+    later = [rec for rec in recs[cut[0] + 1:] if rec.vehicle == recs[cut[0]].vehicle]
+    assert later and later[0].extra.get("retry") is True  # the failed try hands the car to its retries
+    assert r.status == "solved" and r.verified
+
+
+def test_without_the_cut_limit_the_last_re_solve_is_not_checked(monkeypatch):
+    import cr_opt.solve as solve_mod
+
+    monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
+    s = load_strategies(DATA / "opt_2v_conflict.json")
+    r = solve(s, OptConfig(**CFG, obca_cut_limit=None))
+    refined = [rec for rec in r.stages if rec.name == "obca" and rec.extra.get("refine")]
+    assert refined and not any("end_clearance" in rec.extra for rec in refined)
 
 
 def test_the_exact_check_re_solve_is_capped_and_a_capped_one_restarts_from_the_start_path(monkeypatch):

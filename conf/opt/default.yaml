@@ -26,6 +26,7 @@ active_set_rounds: 5
 obca_refine_rounds: 1     # exact-check re-solves of a converged single-car OBCA stage (0: none)
 obca_refine_max_iter: 400  # IPOPT iterations of such a re-solve; past them it has failed (null = max_iter)
 obca_refine_restart: false  # where that re-solve fails: true, the car is solved once more from its start path; false, its try has failed (its retries start from its steps chained)
+obca_cut_limit: 0.5  # m: a car that the last exact-check re-solve leaves deeper inside an obstacle has failed its try (null: accepted)
 obca_reach: false  # a trust region in the single-car OBCA stage: the body moves less than its distance to the nearest obstacle without blocks (measured, off)
 obca_reach_rounds: 4  # re-solves of a car that ends on its trust region or too close to an obstacle
 joint_multipliers: false   # start the joint stage from the OBCA multipliers too (measured: slower)
