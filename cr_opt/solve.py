@@ -421,6 +421,17 @@ def _stages(run: _Run) -> bool:
             return (slowest,)
         return (*config.guided_retry, slowest) if i in run.stitched else config.guided_retry
 
+    def resolve(i: int, sol: Solution, cfg: OptConfig, duals, reach: np.ndarray | None = None) -> Solution:
+        """Car i solved again from ``sol`` with its current blocks (an exact-check re-solve), capped at
+        ``obca_refine_max_iter`` iterations, with the step times free where they were."""
+        free = {"step_times": steps_of(i, sol, cfg), "free_steps": True} if f"c{i}T" in sol.values else {}
+        capped = (cfg if config.obca_refine_max_iter is None
+                  else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
+        if not duals_on:  # half-plane blocks: directions from the start path where the solution is inside
+            free["clear"] = start_path(i)
+        return _clear(build_obca(scenario, guides[i], capped, sol.values[f"c{i}Z"], sol.values[f"c{i}U"],
+                                 static_pts[i], duals, reach=reach, **free).solve(), config)
+
     def refine_reach(i: int, sol: Solution, cfg: OptConfig) -> Solution:
         """``obca_reach``: a converged solve that ends on its trust region, or that the exact check finds too
         close to an obstacle, is solved again from its solution, with the obstacles near it and where it came
@@ -450,13 +461,7 @@ def _stages(run: _Run) -> bool:
             duals = _join(duals, car_ws(Z, add, i))
             static_duals[i] = _join(static_duals[i], car_ws(start_path(i), add, i))
             reach = reach_radii(scenario, Z, static_pts[i], config.degree, config.d_min + config.clearance_margin)
-            free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
-            capped = (cfg if config.obca_refine_max_iter is None
-                      else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
-            if not duals_on:
-                free["clear"] = start_path(i)
-            sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, reach=reach,
-                                    **free).solve(), config)
+            sol = resolve(i, sol, cfg, duals, reach)
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd + 1, start_clearance=_finite(chk.min_static),
                    **clock_extra(i, sol, cfg))
             if not sol.success:
@@ -501,12 +506,7 @@ def _stages(run: _Run) -> bool:
             changed = _split_unclear(run, i, Z, static_pts)
             duals = car_refit(duals, changed, Z, i, static_pts[i])
             static_duals[i] = car_refit(static_duals[i], changed, start_path(i), i, static_pts[i])
-            free = {"step_times": T, "free_steps": True} if f"c{i}T" in sol.values else {}
-            capped = (cfg if config.obca_refine_max_iter is None
-                      else replace(cfg, max_iter=min(cfg.max_iter, config.obca_refine_max_iter)))
-            if not duals_on:  # half-plane blocks: directions from the start path where the solution is inside
-                free["clear"] = start_path(i)
-            sol = _clear(build_obca(scenario, guides[i], capped, Z, U, static_pts[i], duals, **free).solve(), config)
+            sol = resolve(i, sol, cfg, duals)
             rnd += 1
             end = _cut_check(i, sol, cfg) if sol.success and rnd == rounds else {}
             record("obca", sol, i, Ts=cfg.Ts_bar, refine=rnd, start_clearance=_finite(chk.min_static), **end,
