@@ -49,6 +49,30 @@ def test_block_derivatives_on_a_hand_made_problem():
     _assert_same(x, p.f, g, opts, np.random.default_rng(0))
 
 
+def test_the_solution_and_multipliers_ipopt_returns_equal_casadis_recomputed_ones():
+    # a convex problem. The builder skips CasADi's nlp_grad (a reverse sweep of the whole problem at every
+    # build): f, g and lam_x are IPOPT's. At a solution with active bounds and constraints they must equal
+    # the values CasADi computes from the gradient of the Lagrangian.
+    p = NLP("kkt")
+    a = p.var("a", 3, lb=[-1.0, 0.5, -2.0], ub=[1.0, 3.0, 0.2], init=0.3)
+    p.subject_to(a[0] + a[1] + a[2], 1.5, 1.5, name="sum")
+    p.subject_to(a[0] ** 2 + a[1] ** 2, -np.inf, 1.0, name="disc")
+    p.minimize((a[0] - 2.0) ** 2 + (a[1] + 1.0) ** 2 + ca.exp(a[2]))
+    prob = p.build(OptConfig())
+    assert prob.solver.name() == "kkt"
+    sol = prob.solve()
+    assert sol.success, sol.status
+    x, g = ca.vertcat(*p._x), ca.vertcat(*p._g)
+    ref = ca.nlpsol("ref", "ipopt", {"x": x, "f": p.f, "g": g}, nlp_mod.solver_options(OptConfig()))
+    r = ref(x0=0.3, lbx=prob.lbx, ubx=prob.ubx, lbg=prob.lbg, ubg=prob.ubg)
+    np.testing.assert_allclose(sol.x, np.asarray(r["x"]).ravel(), atol=1e-6)
+    np.testing.assert_allclose(sol.objective, float(r["f"]), atol=1e-6)
+    np.testing.assert_allclose(sol.lam_x["a"].ravel(), np.asarray(r["lam_x"]).ravel(), atol=1e-5)
+    np.testing.assert_allclose(np.concatenate([sol.lam_g["sum"], sol.lam_g["disc"]]).ravel(),
+                               np.asarray(r["lam_g"]).ravel(), atol=1e-5)
+    assert np.max(np.abs(sol.lam_x["a"])) > 1e-2  # some bound is active, so lam_x is not trivially zero
+
+
 def test_a_problem_without_objective_solves():
     p = NLP("feasibility")
     a = p.var("a", 2, lb=-5.0, ub=5.0, init=1.0)

@@ -31,6 +31,10 @@ VIOLATED = 1e-6  # a constraint block violated by more than this at a solve's en
 DEADLINE_SAFETY = 2.0  # a watched solve stops when less time is left than this many of its slowest recent iterations
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
+# f, g and the bound multipliers as IPOPT returns them (lam_x = z_U - z_L), not recomputed by CasADi: that
+# needs its "nlp_grad" function, a reverse sweep of the whole problem at every nlpsol (on a 9k-variable joint
+# problem 0.93 s of nlpsol's 0.93 s; 0.07 s without it)
+NO_NLP_GRAD = {"no_nlp_grad": True, "calc_f": False, "calc_g": False, "calc_lam_x": False, "calc_lam_p": False}
 
 
 class SolverKilled(SolverInterrupt):
@@ -149,6 +153,7 @@ class NLP:
         if not exact:
             opts["ipopt.hessian_approximation"] = "limited-memory"
         opts.update(_derivatives(x, self.f, self._g, g, hessian=exact))
+        opts.update(NO_NLP_GRAD)
         watch = None
         timed = budget is not None and math.isfinite(budget.deadline)
         if slow is not None or timed:
@@ -240,8 +245,8 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
     ``hessian`` (IPOPT's limited-memory approximation) only the gradient and the Jacobian are built."""
     n = x.numel()
     f = ca.SX(f)  # a problem without an objective has f = 0
-    index = {str(v): k for k, v in enumerate(ca.symvar(x))}
-    if len(index) != n or n == 0:  # names are unique by construction; if not, let casadi differentiate
+    index = {v.element_hash(): k for k, v in enumerate(ca.symvar(x))}  # a symbol's identity
+    if len(index) != n or n == 0:  # x is distinct symbols by construction; if not, let casadi differentiate
         return {}
     p = ca.SX(0, 1)
     lam_f = ca.SX.sym("lam_f")
@@ -264,7 +269,7 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
         k = b.numel()
         v = ca.symvar(b)
         if v:
-            cols = [index[str(e)] for e in v]
+            cols = [index[e.element_hash()] for e in v]
             V = ca.vertcat(*v)
             P = ca.DM(ca.Sparsity.triplet(len(v), n, list(range(len(v))), cols), 1.0)
             jac.append(ca.mtimes(ca.jacobian(b, V), P))
