@@ -41,6 +41,7 @@ clearance can dip between two samples.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -279,8 +280,16 @@ def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", per
         return (V[k] + ua[k] * tau + 0.5 * ca[k] * tau * tau,
                 D[k] + uw[k] * tau + 0.5 * cw[k] * tau * tau)
 
+    # the same formulas on Python floats for the ODE solver's scalar calls (numpy on scalars was 0.6 s of a
+    # 4-car verification's 1.1 s)
+    bpl, Vl, Dl, ual, uwl = bp.tolist(), V.tolist(), D.tolist(), ua.tolist(), uw.tolist()
+    cal, cwl = np.broadcast_to(ca, ua.shape).tolist(), np.broadcast_to(cw, uw.shape).tolist()
+
     def rhs(s: float, z: np.ndarray) -> list[float]:
-        v, d = held(s)
+        k = min(max(bisect.bisect_right(bpl, s) - 1, 0), m - 1)
+        tau = s - bpl[k]
+        v = Vl[k] + ual[k] * tau + 0.5 * cal[k] * tau * tau
+        d = Dl[k] + uwl[k] * tau + 0.5 * cwl[k] * tau * tau
         return [v * math.cos(z[2]), v * math.sin(z[2]), v * math.tan(d) / wheelbase]
 
     step = float(np.min(seg)) if period is None else min(float(np.max(np.diff(t))), float(np.min(seg)) if
