@@ -205,20 +205,29 @@ def column_u(n_elements: int, degree: int) -> np.ndarray:
 def interpolation_matrix(n_elements: int, degree: int, us) -> ca.DM:
     """Sparse W with (Z @ W)[:, q] = the state polynomial at u = us[q] (element units, clipped to the
     horizon). A u on a column picks that column exactly; any other u interpolates inside its element, so an
-    OBCA block can sit between collocation points at no extra variables."""
+    OBCA block can sit between collocation points at no extra variables. Built from its nonzeros (at most
+    d + 1 a column): a dense (N d + 1) x len(us) array grew with the horizon squared."""
     rd = radau(degree)
     d = degree
-    W = np.zeros((n_elements * d + 1, len(us)))
-    for q, u in enumerate(us):
-        u = min(max(float(u), 0.0), float(n_elements))
-        j = min(int(np.floor(u + 1e-12)), n_elements - 1)
-        s = u - j
-        hit = np.nonzero(np.abs(rd.tau - s) < 1e-9)[0]
-        if len(hit):
-            W[j * d + hit[0], q] = 1.0
+    u = np.clip(np.asarray(list(us), float).reshape(-1), 0.0, float(n_elements))
+    nq = len(u)
+    j = np.minimum(np.floor(u + 1e-12).astype(int), n_elements - 1)
+    s = u - j
+    near = np.abs(rd.tau[None, :] - s[:, None]) < 1e-9  # (nq, d+1): u on a column of its element
+    hit = near.any(axis=1)
+    basis = rd.lagrange(s)
+    rows, cols, vals = [], [], []
+    for q in range(nq):
+        if hit[q]:
+            rows.append(j[q] * d + int(np.argmax(near[q])))
+            cols.append(q)
+            vals.append(1.0)
         else:
-            W[j * d:(j + 1) * d + 1, q] = rd.lagrange(np.array([s]))[0]
-    return ca.sparsify(ca.DM(W))
+            rows.extend(range(j[q] * d, (j[q] + 1) * d + 1))
+            cols.extend([q] * (d + 1))
+            vals.extend(basis[q].tolist())
+    sp = ca.Sparsity.triplet(n_elements * d + 1, nq, rows, cols)
+    return ca.DM(sp, ca.DM(vals))
 
 
 def states_at(Z, us, degree: int):
