@@ -97,6 +97,21 @@ def polygon_distances(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     return np.where(gap > 0, dist, gap)
 
 
+def polygon_distances_within(P: np.ndarray, Q: np.ndarray, within: float) -> np.ndarray:
+    """:func:`polygon_distances` where the pair may be closer than ``within``; elsewhere the distance of
+    their enclosing circles (centred on the vertex means), a lower bound that is itself at least ``within``.
+    For scans of many bodies against an obstacle that only the close ones matter to."""
+    P, Q = _batch(P, Q)
+    cp, cq = P.mean(axis=1), Q.mean(axis=1)
+    rp = np.sqrt(np.max(np.sum((P - cp[:, None]) ** 2, -1), axis=1))
+    rq = np.sqrt(np.max(np.sum((Q - cq[:, None]) ** 2, -1), axis=1))
+    out = np.linalg.norm(cp - cq, axis=-1) - rp - rq
+    near = out < within
+    if near.any():
+        out[near] = polygon_distances(P[near], Q[near])
+    return out
+
+
 def polygon_distance(P: np.ndarray, Q: np.ndarray):
     """Signed distance of convex polygons: a scalar for one pair (both ``(n, 2)``), else ``(N,)`` as
     :func:`polygon_distances`."""

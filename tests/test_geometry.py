@@ -148,3 +148,24 @@ def test_polytopes_reexports_the_same_functions():
     assert np.ndim(polytopes.polygon_distance(V[0], box(10, 10, 11, 11))) == 0
     G, g = polytopes.body_hrep(p)  # the H-representation is of the same body box
     assert np.all(G @ np.array([3.3, 0.9]) <= g + 1e-12) and np.all(G @ np.array([-0.6, -0.9]) <= g + 1e-12)
+
+
+def test_distances_within_are_exact_where_close_and_a_lower_bound_at_least_within_elsewhere():
+    from cr_opt.geometry import polygon_distances_within
+
+    rng = np.random.default_rng(1)
+
+    def rect(cx, cy, w, h, a):
+        c, s = np.cos(a), np.sin(a)
+        return np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]) @ np.array(
+            [[c, s], [-s, c]]) + [cx, cy]
+
+    P = np.stack([rect(*rng.uniform(0, 20, 2), 3.9, 1.8, rng.uniform(0, 6.3)) for _ in range(3000)])
+    Q = rect(10, 10, 5, 2.5, 0.3)[None]
+    exact = polygon_distances(P, Q)
+    got = polygon_distances_within(P, Q, 1.0)
+    close = exact < 1.0
+    assert close.sum() > 100 and (~close).sum() > 100 and (exact < 0).sum() > 10  # overlaps, near and far
+    np.testing.assert_array_equal(got[close], exact[close])
+    far = got != exact
+    assert np.all(got[far] >= 1.0) and np.all(got <= exact + 1e-12)

@@ -18,7 +18,7 @@ import numpy as np
 from cr_opt.collocation import column_u, evaluate_u, states_at, step_element_lengths
 from cr_opt.config import OptConfig
 from cr_opt.geometry import body_polygons as body_vertices
-from cr_opt.geometry import polygon_distance
+from cr_opt.geometry import polygon_distance, polygon_distances_within
 from cr_opt.guide import CarGuide
 from cr_opt.scenario import Scenario, present_until
 from cr_opt.stages.car import add_car
@@ -37,6 +37,7 @@ from cr_opt.stages.obca import (
 )
 
 VIOLATION_TOL = 1e-3  # the verification tolerance on d_min
+SCAN_EXACT = 1.0  # m above the threshold within which the exact check computes exact car-obstacle distances
 
 
 def n_elements(Z: np.ndarray, degree: int) -> int:
@@ -227,7 +228,7 @@ def tight_points(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, n
     for i in guides:
         cand: Points = {}
         for key, us in static_points[i].items():
-            dist = static_distances(scenario, Z[i], us, d)[key[0]]
+            dist = static_distances(scenario, Z[i], us, d, [key[0]])[0]
             elems = {min(int(np.floor(q)), n_elements(Z[i], d) - 1) for q, dd in zip(us, dist, strict=True)
                      if dd < lim}
             if elems:
@@ -301,8 +302,9 @@ def dense_check(scenario: Scenario, guides: dict[int, CarGuide], Z: dict[int, np
         cand: Points = {}
         for m, o in enumerate(scenario.obstacles):
             O = np.asarray(o, float)[None]
-            u, dist = _refined(u0, lambda q, i=i, O=O: polygon_distance(bodies(i, q), O), thr,
-                               polygon_distance(P, O))
+            # exact wherever the body may come within SCAN_EXACT of the obstacle (min_static is exact there)
+            u, dist = _refined(u0, lambda q, i=i, O=O: polygon_distances_within(bodies(i, q), O, thr + SCAN_EXACT),
+                               thr, polygon_distances_within(P, O, thr + SCAN_EXACT))
             min_static = min(min_static, float(dist.min()))
             cand[m] = [ukey(q) for q in _violated(u, dist, thr, d, config.refine_points)]
             k = int(np.argmin(dist))

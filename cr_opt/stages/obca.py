@@ -146,12 +146,15 @@ def block_name(key) -> str:
     return "_".join(str(k) for k in key)
 
 
-def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int) -> np.ndarray:
-    """Exact distance of the body at element coordinates us to each obstacle: (M, len(us))."""
+def static_distances(scenario: Scenario, Z: np.ndarray, us, degree: int,
+                     obstacles: list[int] | None = None) -> np.ndarray:
+    """Exact distance of the body at element coordinates us to each obstacle (or to those of the indices
+    ``obstacles``, in their order): (M, len(us))."""
     z = np.asarray(states_at(ca.DM(Z), us, degree))
     P = body_vertices(scenario.vehicle, z[0], z[1], z[2])
-    return np.array([polygon_distance(P, np.asarray(o, float)[None]) for o in scenario.obstacles]).reshape(
-        len(scenario.obstacles), len(us))
+    idx = range(len(scenario.obstacles)) if obstacles is None else obstacles
+    return np.array([polygon_distance(P, np.asarray(scenario.obstacles[m], float)[None]) for m in idx]).reshape(
+        len(idx), len(us))
 
 
 @lru_cache(maxsize=32)
