@@ -274,22 +274,19 @@ def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", per
     D = float(tr.delta[0]) + np.concatenate([[0.0], np.cumsum(uw * seg + 0.5 * cw * seg**2)])
     m = len(bp)
 
-    def held(s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        k = np.clip(np.searchsorted(bp, s, side="right") - 1, 0, m - 1)
-        tau = s - bp[k]
-        return (V[k] + ua[k] * tau + 0.5 * ca[k] * tau * tau,
-                D[k] + uw[k] * tau + 0.5 * cw[k] * tau * tau)
-
-    # the same formulas on Python floats for the ODE solver's scalar calls (numpy on scalars was 0.6 s of a
-    # 4-car verification's 1.1 s)
+    # Python floats and bisect: the ODE solver calls this with one time at a time (numpy on scalars was 0.6 s of
+    # a 4-car verification's 1.1 s)
     bpl, Vl, Dl, ual, uwl = bp.tolist(), V.tolist(), D.tolist(), ua.tolist(), uw.tolist()
     cal, cwl = np.broadcast_to(ca, ua.shape).tolist(), np.broadcast_to(cw, uw.shape).tolist()
 
-    def rhs(s: float, z: np.ndarray) -> list[float]:
+    def held(s: float) -> tuple[float, float]:
         k = min(max(bisect.bisect_right(bpl, s) - 1, 0), m - 1)
         tau = s - bpl[k]
-        v = Vl[k] + ual[k] * tau + 0.5 * cal[k] * tau * tau
-        d = Dl[k] + uwl[k] * tau + 0.5 * cwl[k] * tau * tau
+        return (Vl[k] + ual[k] * tau + 0.5 * cal[k] * tau * tau,
+                Dl[k] + uwl[k] * tau + 0.5 * cwl[k] * tau * tau)
+
+    def rhs(s: float, z: np.ndarray) -> list[float]:
+        v, d = held(s)
         return [v * math.cos(z[2]), v * math.sin(z[2]), v * math.tan(d) / wheelbase]
 
     step = float(np.min(seg)) if period is None else min(float(np.max(np.diff(t))), float(np.min(seg)) if
@@ -298,7 +295,7 @@ def integrate_inputs(tr: CarTrajectory, wheelbase: float, hold: str = "zoh", per
                     rtol=rtol, atol=atol, max_step=max(step, 1e-6) * 4)
     if not sol.success or sol.y.shape[1] != n:
         raise RuntimeError(f"car {tr.id}: the ODE solver failed: {sol.message}")
-    v_s, d_s = held(t)
+    v_s, d_s = np.array([held(s) for s in t.tolist()]).reshape(-1, 2).T
     return {"x": sol.y[0], "y": sol.y[1], "psi": sol.y[2], "v": v_s, "delta": d_s}
 
 
