@@ -245,33 +245,40 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
     ``hessian`` (IPOPT's limited-memory approximation) only the gradient and the Jacobian are built."""
     n = x.numel()
     f = ca.SX(f)  # a problem without an objective has f = 0
-    index = {v.element_hash(): k for k, v in enumerate(ca.symvar(x))}  # a symbol's identity
-    if len(index) != n or n == 0:  # x is distinct symbols by construction; if not, let casadi differentiate
+    if n == 0 or len(ca.symvar(x)) != n:  # x is distinct symbols by construction; if not, let casadi differentiate
         return {}
     p = ca.SX(0, 1)
     lam_f = ca.SX.sym("lam_f")
     lam_g = ca.SX.sym("lam_g", sum(b.numel() for b in blocks))
+    # each block's variables and their positions in x: x = arange(n) evaluated through them, one call
+    held = [ca.symvar(b) for b in blocks]
+    Vs = [ca.vertcat(*v) for v in held]
+    pos = np.asarray(ca.Function("positions", [x], [ca.vertcat(*Vs) if Vs else ca.SX(0, 1)])(np.arange(n)),
+                     float).ravel().astype(np.int64)
+    bounds = np.cumsum([0] + [len(v) for v in held])
     jac = []
     hvals: list[ca.SX] = []  # Hessian terms of the upper triangle, with their (row, col)
-    hkeys: list[tuple[int, int]] = []
+    hrows: list[np.ndarray] = []
+    hcols: list[np.ndarray] = []
 
-    def add_upper(H: ca.SX, cols: list[int]) -> None:
-        rr, cc = H.sparsity().get_triplet()
-        keep = [q for q, (a, b) in enumerate(zip(rr, cc, strict=True)) if cols[a] <= cols[b]]
-        if keep:
-            hvals.append(H.nz[keep])
-            hkeys.extend((cols[rr[q]], cols[cc[q]]) for q in keep)
+    def add_upper(H: ca.SX, cols: np.ndarray) -> None:
+        rr, cc = (np.asarray(q, np.int64) for q in H.sparsity().get_triplet())
+        a, b = cols[rr], cols[cc]
+        keep = np.nonzero(a <= b)[0]
+        if len(keep):
+            hvals.append(H.nz[keep.tolist()])
+            hrows.append(a[keep])
+            hcols.append(b[keep])
 
     if hessian:
-        add_upper(lam_f * ca.hessian(f, x)[0], list(range(n)))
+        add_upper(lam_f * ca.hessian(f, x)[0], np.arange(n))
     r = 0
-    for b in blocks:
+    for q, b in enumerate(blocks):
         k = b.numel()
-        v = ca.symvar(b)
-        if v:
-            cols = [index[e.element_hash()] for e in v]
-            V = ca.vertcat(*v)
-            P = ca.DM(ca.Sparsity.triplet(len(v), n, list(range(len(v))), cols), 1.0)
+        if held[q]:
+            cols = pos[bounds[q]:bounds[q + 1]]
+            V = Vs[q]
+            P = ca.DM(ca.Sparsity.triplet(len(cols), n, list(range(len(cols))), cols.tolist()), 1.0)
             jac.append(ca.mtimes(ca.jacobian(b, V), P))
             if hessian:
                 add_upper(ca.hessian(ca.dot(lam_g[r:r + k], b), V)[0], cols)
@@ -284,12 +291,11 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
     if not hessian:  # IPOPT's limited-memory approximation: no second derivatives
         return out
     # entries that several blocks share are summed by one sparse 0/1 matrix product
-    unique = sorted(set(hkeys), key=lambda ij: (ij[1], ij[0]))  # column-major: the order of the nonzeros
-    slot = {ij: q for q, ij in enumerate(unique)}
-    S = ca.DM(ca.Sparsity.triplet(len(unique), len(hkeys), [slot[ij] for ij in hkeys], list(range(len(hkeys)))),
-              1.0)
-    sp = ca.Sparsity.triplet(n, n, [i for i, _ in unique], [j for _, j in unique])
-    H = ca.SX(sp, ca.mtimes(S, ca.vertcat(*hvals))) if unique else ca.SX(n, n)
+    keys = np.concatenate(hcols) * n + np.concatenate(hrows) if hvals else np.zeros(0, np.int64)
+    unique, slot = np.unique(keys, return_inverse=True)  # column-major: the order of the nonzeros
+    S = ca.DM(ca.Sparsity.triplet(len(unique), len(keys), slot.tolist(), list(range(len(keys)))), 1.0)
+    sp = ca.Sparsity.triplet(n, n, (unique % n).tolist(), (unique // n).tolist())
+    H = ca.SX(sp, ca.mtimes(S, ca.vertcat(*hvals))) if len(unique) else ca.SX(n, n)
     out["hess_lag"] = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                                   ["triu_hess_gamma_x_x"])
     return out
