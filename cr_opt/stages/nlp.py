@@ -251,11 +251,11 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
     lam_f = ca.SX.sym("lam_f")
     lam_g = ca.SX.sym("lam_g", sum(b.numel() for b in blocks))
     # each block's variables and their positions in x: x = arange(n) evaluated through them, one call
-    held = [ca.symvar(b) for b in blocks]
-    Vs = [ca.vertcat(*v) for v in held]
+    syms = [ca.symvar(b) for b in blocks]
+    Vs = [ca.vertcat(*v) for v in syms]
     pos = np.asarray(ca.Function("positions", [x], [ca.vertcat(*Vs) if Vs else ca.SX(0, 1)])(np.arange(n)),
                      float).ravel().astype(np.int64)
-    bounds = np.cumsum([0] + [len(v) for v in held])
+    bounds = np.cumsum([0] + [len(v) for v in syms])
     jac = []
     hvals: list[ca.SX] = []  # Hessian terms of the upper triangle, with their (row, col)
     hrows: list[np.ndarray] = []
@@ -275,7 +275,7 @@ def _derivatives(x: ca.SX, f, blocks: list[ca.SX], g: ca.SX, hessian: bool = Tru
     r = 0
     for q, b in enumerate(blocks):
         k = b.numel()
-        if held[q]:
+        if syms[q]:
             cols = pos[bounds[q]:bounds[q + 1]]
             V = Vs[q]
             P = ca.DM(ca.Sparsity.triplet(len(cols), n, list(range(len(cols))), cols.tolist()), 1.0)
