@@ -52,6 +52,10 @@ class EnvConfig:
     # the replay full of recent, relevant starts
     max_steps: int = 100
     eval_max_steps: int = 500  # the step limit of greedy evaluation and cr-rollout
+    # greedy evaluation and cr-rollout: at a joint configuration the rollout has met before (where a greedy
+    # policy loops for ever), each car not home takes a random collision-free legal move with this chance,
+    # seeded by ``seed`` (cr_torchrl/rollout.py); 0: the rollout stops at the first repeat
+    eval_escape: float = 0.5
     arrival: Any | None = None  # None: each car's on_arrival from the scenario; or leave/stay, or a list
     # the grid rules the policy learns (and is evaluated) under: body (no handover; car bodies at their
     # nominal poses body_clearance apart and obstacle_clearance from the obstacles; a move that breaks one is
@@ -300,6 +304,7 @@ def validate(cfg: DictConfig | dict, source: str | None = None) -> None:
           "use 2 (28 x 28 observations) or more; 10 gives the paper's 140 x 140")
     positive("env.max_steps", integer=True)
     positive("env.eval_max_steps", integer=True)
+    unit("env.eval_escape")
     r = get("reward")
     check("reward.metric", r["metric"] in DISTANCES, "unknown distance", f"use one of {', '.join(DISTANCES)}")
     check("reward.scale", r["scale"] is not None and r["scale"] > 0, "must be positive (a factor on the whole "

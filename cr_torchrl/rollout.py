@@ -5,9 +5,14 @@
 The greedy policy is the training's own policy module (:func:`cr_torchrl.models.q_policy`: argmax Q, ties
 to the lowest action index, over the legal moves when the policy was trained with them), acting in one
 copy of the batched TorchRL env with the same transforms as training. It drives every car until every car
-has arrived, the step limit is reached, or the joint configuration repeats (a deterministic policy in a
-deterministic world then loops for ever). The file is always written; if some car did not arrive it says
-``complete: false`` and the command exits with status 2.
+has arrived or the step limit is reached. A deterministic policy in a deterministic world that meets a joint
+configuration again loops for ever (two cars of a swap waiting for each other, a car rocking between two
+poses). With ``escape`` = 0 the rollout stops there. With ``escape`` > 0 (the default preset's 0.5, which
+the policy file records) each car that is not home takes, with that chance, a uniformly random legal move
+at every configuration the rollout has seen before, the joint move drawn again (up to 8 times) until it
+collides with nothing; the draws come from a generator seeded with ``seed``, so the same policy and seed
+give the same strategy. The retiming then cuts the detours of the escapes out of the paths. The file is
+always written; if some car did not arrive it says ``complete: false`` and the command exits with status 2.
 
 A run directory's ``policy.pt`` is the best evaluated policy of the run; where it is unreadable,
 ``cr-rollout`` says so and takes the best policy saved in ``checkpoints/last.pt``.
@@ -22,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from cr_opt.scenario import Pose2, Scenario, ScenarioError, load_scenario
@@ -34,6 +40,7 @@ from cr_torchrl.checkpoint import (
     read_torch_file,
 )
 from cr_torchrl.envs.options import EnvOptions
+from cr_torchrl.grid.rules import N_ACTIONS
 from cr_torchrl.planner.retime import RETIME_SECONDS, retime
 
 GROUP = "agents"
@@ -46,8 +53,9 @@ class RolloutResult:
     arrived: dict[int, bool]
     collisions: int
     steps: int
-    looped: bool = False
+    looped: bool = False  # a joint configuration came again (with escape = 0 the rollout stopped there)
     rewards: dict[int, float] = field(default_factory=dict)
+    escapes: int = 0  # steps at which some car took a random escape move
 
     @property
     def complete(self) -> bool:
@@ -90,13 +98,38 @@ def greedy_policy(net: torch.nn.Module, env, legal: bool):
     return q_policy(net, env.full_action_spec_unbatched, masked=legal)
 
 
+ESCAPE_DRAWS = 8  # joint escape moves drawn at a repeated configuration before the greedy move is kept
+
+
+def escape_move(core, state, action: np.ndarray, legal: np.ndarray, p: float,
+                rng: np.random.Generator) -> np.ndarray | None:
+    """A joint action for one copy at a configuration seen before: each car not home takes, with chance
+    ``p``, a uniformly random move of ``legal`` [n, 7] instead of ``action`` [n]; drawn again (up to
+    ``ESCAPE_DRAWS`` times) until no car collides. None where every draw collided or changed nothing."""
+    active = ~state.done[0]
+    for _ in range(ESCAPE_DRAWS):
+        pick = active & (rng.random(len(action)) < p)
+        if not pick.any():
+            continue
+        a = action.copy()
+        for i in np.nonzero(pick)[0]:
+            a[i] = rng.choice(np.nonzero(legal[i])[0])
+        if not (core.step(state, a[None]).collided[0] & active).any():
+            return a
+    return None
+
+
 @torch.no_grad()
-def greedy_rollout(policy, env) -> RolloutResult:
+def greedy_rollout(policy, env, escape: float = 0.0, seed: int = 0) -> RolloutResult:
     """Run ``policy`` (a TensorDict module writing ``("agents", "action")``) in ``env`` (one copy, from
-    :func:`make_eval_env`) from the start until every car arrives, the step limit, or a repeated state."""
+    :func:`make_eval_env`) from the start until every car arrives or the step limit; at a repeated joint
+    configuration it stops (``escape`` = 0) or takes seeded random escape moves (:func:`escape_move`)."""
+    if not 0.0 <= escape <= 1.0:
+        raise ValueError(f"escape must lie in [0, 1], got {escape!r}")
     base = getattr(env, "base_env", env)
     sc = base.scenario
     ids = [v.id for v in sc.vehicles]
+    rng = np.random.default_rng(seed)
     td = env.reset()
     st = base.gstate
 
@@ -106,19 +139,30 @@ def greedy_rollout(policy, env) -> RolloutResult:
     states = {vid: [pose(i)] for i, vid in enumerate(ids)}
     rewards = {vid: 0.0 for vid in ids}
     seen: set[bytes] = set()
-    collisions, steps, looped = 0, 0, False
+    collisions, steps, looped, escapes = 0, 0, False, 0
     modules = [m for m in policy.modules() if isinstance(m, torch.nn.Module)]
     was_training = [m.training for m in modules]
     policy.eval()
     try:
         while not st.done.all() and steps < base.core.max_steps:
             key = st.front.tobytes() + st.back.tobytes() + st.done.tobytes()
-            if key in seen:
-                looped = True
+            repeat = key in seen
+            looped |= repeat
+            if repeat and escape == 0.0:
                 break
             seen.add(key)
             active = ~st.done[0]
-            td = env.step(policy(td)).get("next")
+            td = policy(td)
+            if repeat:
+                act = td.get((GROUP, "action")).reshape(-1).numpy()
+                mask = td.get((GROUP, "action_mask"), None)
+                legal = (mask.reshape(len(ids), -1).numpy() if mask is not None
+                         else np.ones((len(ids), N_ACTIONS), dtype=bool))
+                new = escape_move(base.core, st, act, legal, escape, rng)
+                if new is not None:
+                    td.set((GROUP, "action"), torch.as_tensor(new).reshape(td.get((GROUP, "action")).shape))
+                    escapes += 1
+            td = env.step(td).get("next")
             st = base.gstate
             steps += 1
             coll = td.get((GROUP, "info", "collision")).reshape(-1).numpy() > 0
@@ -133,14 +177,14 @@ def greedy_rollout(policy, env) -> RolloutResult:
             m.train(t)
     arrived = {vid: bool(st.done[0, i]) for i, vid in enumerate(ids)}
     return RolloutResult(scenario=sc, states=states, arrived=arrived, collisions=collisions, steps=steps,
-                         looped=looped, rewards=rewards)
+                         looped=looped, rewards=rewards, escapes=escapes)
 
 
 def rollout_net(net: torch.nn.Module, scenario: str | Scenario | dict, options: EnvOptions,
-                legal: bool) -> RolloutResult:
-    """The greedy rollout of a bare Q-network (the env and policy module built here)."""
+                legal: bool, escape: float = 0.0, seed: int = 0) -> RolloutResult:
+    """The rollout of a bare Q-network (the env and policy module built here)."""
     env = make_eval_env(scenario, options, legal)
-    return greedy_rollout(greedy_policy(net, env, legal), env)
+    return greedy_rollout(greedy_policy(net, env, legal), env, escape=escape, seed=seed)
 
 
 def git_commit() -> str | None:
@@ -156,7 +200,8 @@ def to_strategies(res: RolloutResult, source: dict[str, Any]):
     from cr_opt.strategies import Strategies
 
     return Strategies(scenario=res.scenario, states=res.states, arrived=res.arrived, source=source,
-                      collisions=res.collisions, extra={"steps": res.steps, "looped": res.looped})
+                      collisions=res.collisions,
+                      extra={"steps": res.steps, "looped": res.looped, "escapes": res.escapes})
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -219,6 +264,14 @@ def options_of(meta: dict, max_steps: int | None = None) -> EnvOptions:
                       pixels_per_cell=int(opts["pixels_per_cell"]), channels_first=True, **extra)
 
 
+def escape_of(meta: dict, escape: float | None = None, seed: int | None = None) -> tuple[float, int]:
+    """The escape chance and seed of a rollout: those given, else the ones training evaluated the policy
+    with (``meta["rollout"]``; a policy file from before escapes: 0, seed 0)."""
+    rec = meta.get("rollout") or {}
+    return (float(rec.get("escape", 0.0)) if escape is None else float(escape),
+            int(rec.get("seed", 0)) if seed is None else int(seed))
+
+
 def _error(msg: str) -> int:
     print(f"cr-rollout: error: {msg}", file=sys.stderr)
     return 2
@@ -231,7 +284,11 @@ def main(argv: list[str] | None = None) -> int:
                     "(default: the one the policy was trained on)")
     ap.add_argument("-o", "--output", default="strategies.json", help="strategies file to write")
     ap.add_argument("--png", default=None, help="PNG strip (default: next to the output, .png)")
-    ap.add_argument("--seed", type=int, default=0, help="torch seed (the greedy rollout is deterministic)")
+    ap.add_argument("--escape", type=float, default=None, help="chance of a random escape move for each car not "
+                    "home at a repeated configuration; 0: stop there (default: what training evaluated with, "
+                    "recorded in the policy file; 0 for older files)")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the escape moves (default: the one training "
+                    "evaluated with, so the strategy is the one training ranked)")
     ap.add_argument("--max-steps", type=int, default=None, help="step limit (default: the policy's eval limit)")
     ap.add_argument("--no-retime", action="store_true", help="write the policy's own schedule (default: retime "
                     "it: the same paths with their loops and detours cut, each car as early as the rules allow)")
@@ -242,7 +299,6 @@ def main(argv: list[str] | None = None) -> int:
     from cr_opt.strategies import write_strategies
     from cr_torchrl.viz import save_strip
 
-    torch.manual_seed(args.seed)
     try:
         net, meta, path = load_for_rollout(args.policy, warn=lambda m: print(f"cr-rollout: warning: {m}",
                                                                              file=sys.stderr))
@@ -252,15 +308,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         return _error(f"--max-steps: must be at least 1, got {args.max_steps}")
     options = options_of(meta, args.max_steps)
+    escape, seed = escape_of(meta, args.escape, args.seed)
+    if not 0.0 <= escape <= 1.0:
+        return _error(f"--escape: must lie in [0, 1], got {escape:g}")
+    torch.manual_seed(seed)
     if scenario.n_vehicles != len(meta["scenario"]["vehicles"]):
         print(f"cr-rollout: note: the policy was trained with {len(meta['scenario']['vehicles'])} cars, "
               f"scenario {scenario.name} has {scenario.n_vehicles}", file=sys.stderr)
     try:
-        res = rollout_net(net, scenario, options, legal=bool(meta.get("legal_actions", False)))
+        res = rollout_net(net, scenario, options, legal=bool(meta.get("legal_actions", False)), escape=escape,
+                          seed=seed)
     except (RuntimeError, ValueError) as e:  # e.g. a scenario whose observations do not fit the network
         return _error(f"{path}: cannot drive scenario {scenario.name} with this policy ({type(e).__name__}: "
                       f"{str(e).splitlines()[0] if str(e) else ''})")
-    source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": args.seed, "commit": git_commit(),
+    source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": seed, "escape": escape, "escapes": res.escapes, "commit": git_commit(),
               "train_seed": meta.get("seed"), "makespan": res.makespan, "policy_makespan": res.makespan,
               "steps": res.steps,
               "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps"),
@@ -287,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
         if retimed is not None:
             print(f"cr-rollout: retimed: {retimed.summary()}")
         return 0
-    why = "the policy loops" if res.looped else f"step limit {options.max_steps} reached"
+    why = ("the policy loops" if res.looped and escape == 0.0
+           else f"step limit {options.max_steps} reached, {res.escapes} escape moves")
     print(f"cr-rollout: {scenario.name}: INCOMPLETE: {n_arr}/{scenario.n_vehicles} cars arrived ({why}), "
           f"{res.collisions} collisions; wrote {out} with complete: false", file=sys.stderr)
     return 2

@@ -492,7 +492,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
                             "max_steps": int(cfg.env.eval_max_steps),
                             "arrival": OmegaConf.to_container(cfg.env, resolve=True)["arrival"],
-                            "pixels_per_cell": int(cfg.env.pixels_per_cell), **rule_options(cfg)}}
+                            "pixels_per_cell": int(cfg.env.pixels_per_cell), **rule_options(cfg)},
+            "rollout": {"escape": float(cfg.env.eval_escape), "seed": seed}}
     model_cfg = {**OmegaConf.to_container(cfg.model, resolve=True), "ppc": int(cfg.env.pixels_per_cell)}
 
     def policy_meta(ev: dict[str, Any] | None) -> dict[str, Any]:
@@ -554,9 +555,10 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             eval_seconds[0] += time.time() - t0
 
     def _evaluate() -> dict[str, Any]:
-        res = greedy_rollout(policy, eval_env)
+        res = greedy_rollout(policy, eval_env, escape=float(cfg.env.eval_escape), seed=seed)
         S.evals += 1
         ev = {"frames": S.frames, "agent_steps": S.agent_steps, "success": res.success, "complete": res.complete,
+              "escapes": res.escapes, "greedy_success": res.success and not res.looped,
               "arrived": sum(res.arrived.values()), "collisions": res.collisions, "makespan": res.makespan,
               "makespan_arrived": res.makespan_arrived, "steps": res.steps,
               "makespan_retimed": retimed_makespan(res),
@@ -569,6 +571,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             S.best_weights = {k: v.detach().clone() for k, v in net.state_dict().items()}
             save_policy_file(run_dir / cfg.train.policy_file, net, model_cfg, policy_meta(ev))
         log("eval/success", float(res.success))
+        log("eval/greedy_success", float(ev["greedy_success"]))  # solved without an escape move
+        log("eval/escapes", res.escapes)
         log("eval/arrived_frac", ev["arrived"] / n_cars)
         log("eval/collisions", res.collisions)
         log("eval/reward_mean", ev["reward"])

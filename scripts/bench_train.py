@@ -137,6 +137,7 @@ def run_one(scenario: str, seed: int, out: Path, timeout: float, extra: list[str
 
         st = load_strategies(strat)  # validates
         row.update(makespan=st.makespan, policy_makespan=st.source.get("policy_makespan", st.makespan),
+                   escapes=st.source.get("escapes"),
                    complete=st.complete, collisions=st.collisions, strategies=str(strat),
                    replay=replay_label(replay_check(strat, row["rules"]), st.complete, st.collisions))
     return row
@@ -372,9 +373,9 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
     optimised and verified."""
     lines = [header,
              "| lot | cars | solved | first solve s (frames) | train wall-clock s | agent-steps | rollout makespan: "
-             "policy | retimed | optimum (same rules) | ratio (retimed) | ratio (policy) | cr-opt status | verified | "
-             "cr-opt s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "policy | escapes | retimed | optimum (same rules) | ratio (retimed) | ratio (policy) | cr-opt status | "
+             "verified | cr-opt s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     ratios, policy_ratios = [], []
     for r in rows:
         ratio = r["makespan"] / r["optimum"] if r.get("complete") and r.get("optimum") else None
@@ -388,7 +389,7 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
         rollout = fmt(r.get("makespan")) + ("" if r.get("complete") or r.get("makespan") is None else " (incomplete)")
         lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {first} | "
                      f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | "
-                     f"{fmt(r.get('policy_makespan', r.get('makespan')))} | {rollout} | "
+                     f"{fmt(r.get('policy_makespan', r.get('makespan')))} | {fmt(r.get('escapes'))} | {rollout} | "
                      f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {fmt(p_ratio, '.2f')} | "
                      f"{r.get('opt_status', '-')} | "
                      f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")

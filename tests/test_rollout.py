@@ -60,6 +60,50 @@ def test_greedy_rollout_acts_through_the_policy_module_and_its_mask():
     assert seen[0] == (1, 1, 3, 28, 28)  # the env's own observations, [copies, cars, 3, H, W]
 
 
+def test_escape_moves_leave_a_loop_seeded_and_collision_free():
+    """A policy that always stops loops at once: with escape 0 the rollout ends there; with escape > 0 the
+    cars not home take seeded random legal moves at every repeated configuration, none of which collides
+    (the policy's own Stop never does), the same seed giving the same rollout."""
+    from cr_torchrl.grid.rules import STOP
+
+    opts = EnvOptions(pixels_per_cell=2, max_steps=120, rules="body")
+
+    def run(escape, seed=0):
+        env = make_eval_env("parking_2v", opts, legal=True)
+        return greedy_rollout(greedy_policy(Scripted([STOP]), env, legal=True), env, escape=escape, seed=seed)
+
+    stuck = run(0.0)
+    assert stuck.looped and stuck.steps == 1 and stuck.escapes == 0 and not stuck.complete
+    a, b, c = run(0.5), run(0.5), run(0.5, seed=1)
+    assert a.looped and a.escapes > 10 and a.collisions == 0 and c.collisions == 0
+    assert a.states == b.states and a.steps == b.steps and a.states != c.states
+    moved = {vid: len(set(s)) for vid, s in a.states.items()}
+    assert all(k > 1 for k in moved.values()), moved  # every car left its start pose
+    from cr_torchrl.planner.check import check_strategies
+
+    rep = check_strategies(to_strategies(a, {"kind": "dqn"}), rules="body")  # replayed to the end: every step legal
+    assert not rep.ok and rep.step == a.steps and rep.reason.startswith("never arrives"), rep
+    with pytest.raises(ValueError, match="escape"):
+        run(1.5)
+
+
+def test_cli_escape_defaults_to_the_policy_file(tmp_path):
+    """cr-rollout takes the escape chance and seed that training evaluated with (``meta["rollout"]``), so
+    it writes the strategy training ranked; ``--escape 0`` gives the plain greedy rollout."""
+    from cr_torchrl.rollout import escape_of
+
+    assert escape_of({}) == (0.0, 0)  # a file from before escapes
+    assert escape_of({"rollout": {"escape": 0.5, "seed": 3}}) == (0.5, 3)
+    assert escape_of({"rollout": {"escape": 0.5, "seed": 3}}, 0.0, 7) == (0.0, 7)
+    _untrained_policy(tmp_path / "policy.pt", scenario="parking_2v", rollout={"escape": 0.5, "seed": 3})
+    main([str(tmp_path), "-o", str(tmp_path / "s.json"), "--no-retime", "--max-steps", "60"])
+    src = load_strategies(tmp_path / "s.json").source
+    assert src["escape"] == 0.5 and src["seed"] == 3
+    main([str(tmp_path), "-o", str(tmp_path / "g.json"), "--escape", "0", "--max-steps", "60"])
+    assert load_strategies(tmp_path / "g.json").source["escape"] == 0.0
+    assert main([str(tmp_path), "-o", str(tmp_path / "x.json"), "--escape", "2"]) == 2
+
+
 def test_strategies_round_trip(tmp_path):
     res = rollout_net(Scripted(PATH_1V), "parking_1v", EnvOptions(pixels_per_cell=2), legal=False)
     st = to_strategies(res, {"kind": "dqn", "checkpoint": "x.pt", "seed": 0, "commit": None})
@@ -88,7 +132,7 @@ def test_strategies_validation_errors(tmp_path, mutate, field):
         validate_strategies_dict(d, source="t.json")
 
 
-def _untrained_policy(path, scenario="parking_2v"):
+def _untrained_policy(path, scenario="parking_2v", rollout=None):
     from cr_opt.scenario import load_scenario
 
     torch.manual_seed(0)
@@ -99,6 +143,8 @@ def _untrained_policy(path, scenario="parking_2v"):
             "env_options": {"rewards": {"collision": -1000.0, "stop": -10.0, "distance": -1.0, "time": -1.0,
                                         "goal": 10000.0, "metric": "frobenius", "scale": 1.0},
                             "max_steps": 60, "arrival": None, "pixels_per_cell": 2}}
+    if rollout is not None:
+        meta["rollout"] = rollout
     save_policy_file(path, net, model, meta)
     return path
 
@@ -149,7 +195,7 @@ def _waiting_1v(monkeypatch):
 
     real = ro.rollout_net
 
-    def waiting(net, sc, options, legal):
+    def waiting(net, sc, options, legal, **kw):
         res = real(Scripted(PATH_1V), "parking_1v", options, legal=False)
         return replace(res, states={k: [v[0], v[0], *v] for k, v in res.states.items()}, steps=res.steps + 2)
 

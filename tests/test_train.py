@@ -255,7 +255,7 @@ def test_tensorboard_tags(tmp_path):
     for t in ["train/episode_reward/car0", "train/episode_reward_mean", "train/success_rate",
               "train/collisions_per_episode", "train/episode_length", "train/loss", "train/q_mean",
               "train/epsilon", "train/lr", "train/frames_per_s", "eval/success", "eval/arrived_frac",
-              "eval/collisions", "hparam/solved", "hparam/best_makespan"]:
+              "eval/collisions", "eval/greedy_success", "eval/escapes", "hparam/solved", "hparam/best_makespan"]:
         assert t in scalars, f"missing TensorBoard tag {t}; have {sorted(scalars)}"
     # the arrived fraction has a point at every evaluation, solved or not
     assert len(scalars["eval/arrived_frac"]) == res["evaluations"] >= 2

@@ -14,6 +14,7 @@ env:
   num_envs: 24
   max_steps: 500
   random_start: 0.0       # every episode at the scenario's start
+  eval_escape: 0.0        # greedy evaluation and rollout stop at the first repeated configuration
 reward:
   scale: 1.0
 model:
