@@ -321,9 +321,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, ValueError) as e:  # e.g. a scenario whose observations do not fit the network
         return _error(f"{path}: cannot drive scenario {scenario.name} with this policy ({type(e).__name__}: "
                       f"{str(e).splitlines()[0] if str(e) else ''})")
-    source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": seed, "escape": escape, "escapes": res.escapes, "commit": git_commit(),
+    source = {"kind": "dqn", "checkpoint": str(Path(path).resolve()), "seed": seed, "commit": git_commit(),
               "train_seed": meta.get("seed"), "makespan": res.makespan, "policy_makespan": res.makespan,
-              "steps": res.steps,
+              "steps": res.steps, "escape": escape, "escapes": res.escapes,
               "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps"),
               "rules": options_rules(options)}
     strategies = to_strategies(res, source)
