@@ -743,6 +743,8 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                   "best_makespan": best["makespan"] if best["success"] else None,
                   "best_makespan_retimed": strategy_makespan(best) if best["success"] else None,
                   "first_solve": S.first_solve, "best": best, "final": final,
+                  # the first evaluation solved with no repeated configuration (no escape move)
+                  "first_greedy_solve": next((e for e in S.history if e.get("greedy_success")), None),
                   "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
                   "wall_s": wall_s, "retime_s": retime_cache.get("seconds", 0.0), "eval_s": eval_seconds[0],
                   "run_dir": str(run_dir),

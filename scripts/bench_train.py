@@ -126,6 +126,8 @@ def run_one(scenario: str, seed: int, out: Path, timeout: float, extra: list[str
     row.update(solved=res["solved"], frames=res["frames"], agent_steps=res["agent_steps"], train_s=res["wall_s"],
                stopped=res["stopped"], lower_bound=res.get("lower_bound"),
                first_frames=first.get("frames"), first_makespan=first.get("makespan"), first_s=first.get("wall"),
+               greedy_frames=(res.get("first_greedy_solve") or {}).get("frames"),
+               greedy_s=(res.get("first_greedy_solve") or {}).get("wall"),
                best_makespan=res.get("best_makespan"), best_frames=best.get("frames"),
                rules=res.get("rules", "plain"))
     strat = run_dir / "strategies.json"
@@ -374,8 +376,8 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
     lines = [header,
              "| lot | cars | solved | first solve s (frames) | train wall-clock s | agent-steps | rollout makespan: "
              "policy | escapes | retimed | optimum (same rules) | ratio (retimed) | ratio (policy) | cr-opt status | "
-             "verified | cr-opt s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "verified | cr-opt s | first greedy solve s (frames) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     ratios, policy_ratios = [], []
     for r in rows:
         ratio = r["makespan"] / r["optimum"] if r.get("complete") and r.get("optimum") else None
@@ -386,13 +388,15 @@ def suite_table(rows: list[dict[str, Any]], header: str, skipped: list[str] = ()
             policy_ratios.append(p_ratio)
         first = (f"{r['first_s']:.0f} ({r['first_frames']:,})" if r.get("first_s") is not None
                  and r.get("first_frames") is not None else "-")
+        greedy = (f"{r['greedy_s']:.0f} ({r['greedy_frames']:,})" if r.get("greedy_s") is not None
+                  and r.get("greedy_frames") is not None else "-")
         rollout = fmt(r.get("makespan")) + ("" if r.get("complete") or r.get("makespan") is None else " (incomplete)")
         lines.append(f"| {r['scenario']} | {r['cars']} | {'yes' if r['solved'] else 'NO'} | {first} | "
                      f"{r['wall_s']:.0f} | {fmt(r.get('agent_steps'), ',')} | "
                      f"{fmt(r.get('policy_makespan', r.get('makespan')))} | {fmt(r.get('escapes'))} | {rollout} | "
                      f"{fmt(r['optimum'])} ({r['planner']}) | {fmt(ratio, '.2f')} | {fmt(p_ratio, '.2f')} | "
                      f"{r.get('opt_status', '-')} | "
-                     f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} |")
+                     f"{'yes' if r.get('verified') else 'NO'} | {fmt(r.get('opt_s'), '.0f')} | {greedy} |")
     ok_time = all(r["solved"] and r["wall_s"] <= 900 for r in rows)
     mean_ratio = statistics.mean(ratios) if ratios else None
     ok = bool(rows) and all(r["solved"] for r in rows) and ok_time and all(r.get("verified") for r in rows) \

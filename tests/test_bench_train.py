@@ -30,6 +30,7 @@ def bench(monkeypatch):
         trained.append(name)
         return {"scenario": name, "seed": seed, "wall_s": 300.0, "solved": True, "rules": "body",
                 "first_s": 120.0, "first_frames": 50_000, "agent_steps": 123_456, "makespan": makespans[name],
+                "greedy_s": 200.0, "greedy_frames": 80_000,
                 "complete": True, "strategies": f"/x/{name}.json"}
 
     def optimum(sc, budget, rules):
@@ -58,6 +59,7 @@ def test_lots_without_a_plan_are_skipped_and_named(bench, tmp_path):
     assert trained == ["parking_4v", "lot_a", "lot_c", "lot_d"]  # lot_b has no plan: never trained
     assert "skipped (no plan): lot_b (infeasible)" in table
     assert "| lot_a | 3 | yes | 120 (50,000) | 300 |" in table and "| 1.20 |" in table
+    assert table.splitlines()[3].endswith("| 20 | 200 (80,000) |")  # cr-opt s, then the first greedy solve
     assert "4/4 solved" in table and "mean makespan ratio 1.050 over 4 complete rollouts" in table
     assert ok  # mean ratio (1 + 1.2 + 1 + 1) / 4 <= 1.25, all verified, all within 15 min
     rows = json.loads((tmp_path / "out" / "suite.json").read_text())

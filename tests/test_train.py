@@ -434,6 +434,8 @@ def test_learns_parking_1v_and_keeps_the_best(tmp_path):
     assert best["success"] and res["best_makespan"] == best["makespan"] and retimed == best["makespan_retimed"]
     assert retimed <= best["makespan"] and retimed <= first["makespan_retimed"] <= first["makespan"]
     assert res["stopped"] in ("lower bound reached", "patience")
+    fg = res["first_greedy_solve"]  # solved with no repeated configuration, so no escape move
+    assert fg is None or (fg["success"] and fg["greedy_success"] and fg["escapes"] == 0)
     if res["stopped"] == "lower bound reached":
         assert retimed == res["lower_bound"] == 7
     else:
