@@ -55,7 +55,7 @@ class RolloutResult:
     steps: int
     looped: bool = False  # a joint configuration came again (with escape = 0 the rollout stopped there)
     rewards: dict[int, float] = field(default_factory=dict)
-    escapes: int = 0  # steps at which some car took a random escape move
+    escapes: int = 0  # steps at which some car took a random escape move other than its greedy one
 
     @property
     def complete(self) -> bool:
@@ -77,8 +77,9 @@ class RolloutResult:
         return max(done) if done else None
 
 
-def make_eval_env(scenario: str | Scenario | dict, options: EnvOptions, legal: bool):
-    """One copy of the batched env, with the legal-move mask of training when ``legal``."""
+def make_eval_env(scenario: str | Scenario | dict, options: EnvOptions, legal: bool, body: bool = True):
+    """One copy of the batched env, with the legal-move mask of training when ``legal`` (``body``: the mask
+    skips the moves the body rules refuse for the car alone too, ``model.legal_body``)."""
     from cr_torchrl.envs.batched import BatchedParkingEnv
 
     env = BatchedParkingEnv(scenario, num_envs=1, options=options)
@@ -87,7 +88,7 @@ def make_eval_env(scenario: str | Scenario | dict, options: EnvOptions, legal: b
 
         from cr_torchrl.models import LegalActions
 
-        env = TransformedEnv(env, LegalActions(env.core))
+        env = TransformedEnv(env, LegalActions(env.core, body=body))
     return env
 
 
@@ -104,8 +105,9 @@ ESCAPE_DRAWS = 8  # joint escape moves drawn at a repeated configuration before 
 def escape_move(core, state, action: np.ndarray, legal: np.ndarray, p: float,
                 rng: np.random.Generator) -> np.ndarray | None:
     """A joint action for one copy at a configuration seen before: each car not home takes, with chance
-    ``p``, a uniformly random move of ``legal`` [n, 7] instead of ``action`` [n]; drawn again (up to
-    ``ESCAPE_DRAWS`` times) until no car collides. None where every draw collided or changed nothing."""
+    ``p``, a uniformly random move of ``legal`` [n, 7] (its greedy move among them) instead of ``action``
+    [n]; drawn again (up to ``ESCAPE_DRAWS`` times) until no car is penalised for a collision (walls
+    included). None where every draw picked no car or collided: the greedy move is kept."""
     active = ~state.done[0]
     for _ in range(ESCAPE_DRAWS):
         pick = active & (rng.random(len(action)) < p)
@@ -161,7 +163,7 @@ def greedy_rollout(policy, env, escape: float = 0.0, seed: int = 0) -> RolloutRe
                 new = escape_move(base.core, st, act, legal, escape, rng)
                 if new is not None:
                     td.set((GROUP, "action"), torch.as_tensor(new).reshape(td.get((GROUP, "action")).shape))
-                    escapes += 1
+                    escapes += bool((new != act).any())  # a draw may repeat every picked car's greedy move
             td = env.step(td).get("next")
             st = base.gstate
             steps += 1
@@ -181,9 +183,9 @@ def greedy_rollout(policy, env, escape: float = 0.0, seed: int = 0) -> RolloutRe
 
 
 def rollout_net(net: torch.nn.Module, scenario: str | Scenario | dict, options: EnvOptions,
-                legal: bool, escape: float = 0.0, seed: int = 0) -> RolloutResult:
+                legal: bool, escape: float = 0.0, seed: int = 0, body: bool = True) -> RolloutResult:
     """The rollout of a bare Q-network (the env and policy module built here)."""
-    env = make_eval_env(scenario, options, legal)
+    env = make_eval_env(scenario, options, legal, body)
     return greedy_rollout(greedy_policy(net, env, legal), env, escape=escape, seed=seed)
 
 
@@ -317,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
               f"scenario {scenario.name} has {scenario.n_vehicles}", file=sys.stderr)
     try:
         res = rollout_net(net, scenario, options, legal=bool(meta.get("legal_actions", False)), escape=escape,
-                          seed=seed)
+                          seed=seed, body=bool(meta.get("legal_body", True)))
     except (RuntimeError, ValueError) as e:  # e.g. a scenario whose observations do not fit the network
         return _error(f"{path}: cannot drive scenario {scenario.name} with this policy ({type(e).__name__}: "
                       f"{str(e).splitlines()[0] if str(e) else ''})")
@@ -327,6 +329,12 @@ def main(argv: list[str] | None = None) -> int:
               "frames": meta.get("frames"), "agent_steps": meta.get("agent_steps"),
               "rules": options_rules(options)}
     strategies = to_strategies(res, source)
+    ev = meta.get("evaluation") or {}
+    same_run = args.scenario is None and args.max_steps is None and args.escape is None and args.seed is None
+    if same_run and ev and (ev.get("success"), ev.get("makespan")) != (res.success, res.makespan):
+        print(f"cr-rollout: warning: training evaluated this policy as success={ev.get('success')} with makespan "
+              f"{ev.get('makespan')}, this rollout gives success={res.success} with makespan {res.makespan} "
+              "(a near-tie of Q-values rounded differently?)", file=sys.stderr)
     retimed = None
     if res.complete and not args.no_retime:
         try:
@@ -348,8 +356,8 @@ def main(argv: list[str] | None = None) -> int:
         if retimed is not None:
             print(f"cr-rollout: retimed: {retimed.summary()}")
         return 0
-    why = ("the policy loops" if res.looped and escape == 0.0
-           else f"step limit {options.max_steps} reached, {res.escapes} escape moves")
+    why = ("the policy loops" if res.looped and escape == 0.0 else f"step limit {options.max_steps} reached"
+           + (f", {res.escapes} steps with escape moves" if escape > 0 else ""))
     print(f"cr-rollout: {scenario.name}: INCOMPLETE: {n_arr}/{scenario.n_vehicles} cars arrived ({why}), "
           f"{res.collisions} collisions; wrote {out} with complete: false", file=sys.stderr)
     return 2

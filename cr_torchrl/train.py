@@ -492,13 +492,15 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             "env_options": {"rewards": dict(OmegaConf.to_container(cfg.reward)),
                             "max_steps": int(cfg.env.eval_max_steps),
                             "arrival": OmegaConf.to_container(cfg.env, resolve=True)["arrival"],
-                            "pixels_per_cell": int(cfg.env.pixels_per_cell), **rule_options(cfg)},
-            "rollout": {"escape": float(cfg.env.eval_escape), "seed": seed}}
+                            "pixels_per_cell": int(cfg.env.pixels_per_cell), **rule_options(cfg)}}
+    rollout_rec = {"escape": float(cfg.env.eval_escape), "seed": seed}  # what every evaluation of this process uses
     model_cfg = {**OmegaConf.to_container(cfg.model, resolve=True), "ppc": int(cfg.env.pixels_per_cell)}
 
     def policy_meta(ev: dict[str, Any] | None) -> dict[str, Any]:
         at = ev or {"frames": S.frames, "agent_steps": S.agent_steps}
-        return {**meta, "frames": at["frames"], "agent_steps": at["agent_steps"],
+        # the escapes of the evaluation itself (a resumed run may evaluate with others than its best was)
+        return {**meta, "rollout": at.get("rollout", rollout_rec), "frames": at["frames"],
+                "agent_steps": at["agent_steps"],
                 "evaluation": ev and {k: ev[k] for k in ("success", "arrived", "collisions", "makespan")}}
 
     def save_checkpoint() -> Path:
@@ -555,10 +557,10 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             eval_seconds[0] += time.time() - t0
 
     def _evaluate() -> dict[str, Any]:
-        res = greedy_rollout(policy, eval_env, escape=float(cfg.env.eval_escape), seed=seed)
+        res = greedy_rollout(policy, eval_env, escape=rollout_rec["escape"], seed=rollout_rec["seed"])
         S.evals += 1
         ev = {"frames": S.frames, "agent_steps": S.agent_steps, "success": res.success, "complete": res.complete,
-              "escapes": res.escapes, "greedy_success": res.success and not res.looped,
+              "escapes": res.escapes, "greedy_success": res.success and not res.looped, "rollout": rollout_rec,
               "arrived": sum(res.arrived.values()), "collisions": res.collisions, "makespan": res.makespan,
               "makespan_arrived": res.makespan_arrived, "steps": res.steps,
               "makespan_retimed": retimed_makespan(res),
@@ -571,7 +573,7 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
             S.best_weights = {k: v.detach().clone() for k, v in net.state_dict().items()}
             save_policy_file(run_dir / cfg.train.policy_file, net, model_cfg, policy_meta(ev))
         log("eval/success", float(res.success))
-        log("eval/greedy_success", float(ev["greedy_success"]))  # solved without an escape move
+        log("eval/greedy_success", float(ev["greedy_success"]))  # solved with no repeated configuration
         log("eval/escapes", res.escapes)
         log("eval/arrived_frac", ev["arrived"] / n_cars)
         log("eval/collisions", res.collisions)
@@ -743,8 +745,9 @@ def train(cfg: DictConfig, run_dir: str | Path, resume_ckpt: dict | None = None,
                   "best_makespan": best["makespan"] if best["success"] else None,
                   "best_makespan_retimed": strategy_makespan(best) if best["success"] else None,
                   "first_solve": S.first_solve, "best": best, "final": final,
-                  # the first evaluation solved with no repeated configuration (no escape move)
-                  "first_greedy_solve": next((e for e in S.history if e.get("greedy_success")), None),
+                  # the first evaluation solved with no repeated configuration, hence no escape move (one
+                  # from before loop escapes had none)
+                  "first_greedy_solve": next((e for e in S.history if e.get("greedy_success", e["success"])), None),
                   "frames": S.frames, "agent_steps": S.agent_steps, "updates": S.updates, "evaluations": S.evals,
                   "wall_s": wall_s, "retime_s": retime_cache.get("seconds", 0.0), "eval_s": eval_seconds[0],
                   "run_dir": str(run_dir),
@@ -792,6 +795,8 @@ def _resume_config(cfg: DictConfig, overrides: list[str]) -> tuple[DictConfig, d
     path = find_checkpoint(cfg.resume)
     ckpt = load_checkpoint(path)
     saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), ckpt["config"])
+    if "eval_escape" not in ckpt["config"].get("env", {}):  # a run from before loop escapes evaluated without
+        saved.env.eval_escape = 0.0
     extra = [o.lstrip("+") for o in overrides if o.split("=")[0].lstrip("+~") != "resume" and not o.startswith("~")]
     if extra:
         validate(OmegaConf.merge(saved, OmegaConf.from_dotlist(extra)))

@@ -89,19 +89,28 @@ def test_escape_moves_leave_a_loop_seeded_and_collision_free():
 
 def test_cli_escape_defaults_to_the_policy_file(tmp_path):
     """cr-rollout takes the escape chance and seed that training evaluated with (``meta["rollout"]``), so
-    it writes the strategy training ranked; ``--escape 0`` gives the plain greedy rollout."""
-    from cr_torchrl.rollout import escape_of
+    it writes the rollout training ranked: the states equal those of the same network rolled out here with
+    that chance and seed; ``--escape 0`` gives the plain greedy rollout."""
+    from cr_torchrl.rollout import escape_of, load_for_rollout, options_of
 
     assert escape_of({}) == (0.0, 0)  # a file from before escapes
     assert escape_of({"rollout": {"escape": 0.5, "seed": 3}}) == (0.5, 3)
     assert escape_of({"rollout": {"escape": 0.5, "seed": 3}}, 0.0, 7) == (0.0, 7)
-    _untrained_policy(tmp_path / "policy.pt", scenario="parking_2v", rollout={"escape": 0.5, "seed": 3})
-    main([str(tmp_path), "-o", str(tmp_path / "s.json"), "--no-retime", "--max-steps", "60"])
-    src = load_strategies(tmp_path / "s.json").source
-    assert src["escape"] == 0.5 and src["seed"] == 3
-    main([str(tmp_path), "-o", str(tmp_path / "g.json"), "--escape", "0", "--max-steps", "60"])
-    assert load_strategies(tmp_path / "g.json").source["escape"] == 0.0
+    path = _untrained_policy(tmp_path / "policy.pt", scenario="parking_2v", rollout={"escape": 0.5, "seed": 3})
+    net, meta, _ = load_for_rollout(path)
+    opts = options_of(meta)
+    direct = rollout_net(net, "parking_2v", opts, legal=False, escape=0.5, seed=3)
+    assert direct.escapes > 0 and not direct.complete  # untrained: it loops, escapes, and runs to the limit
+    assert main([str(tmp_path), "-o", str(tmp_path / "s.json"), "--no-retime"]) == 2  # incomplete
+    st = load_strategies(tmp_path / "s.json")
+    assert st.source["escape"] == 0.5 and st.source["seed"] == 3 and st.source["escapes"] == direct.escapes
+    assert st.states == direct.states
+    assert main([str(tmp_path), "-o", str(tmp_path / "g.json"), "--escape", "0"]) == 2
+    g = load_strategies(tmp_path / "g.json")
+    assert g.source["escape"] == 0.0 and g.source["escapes"] == 0
+    assert g.states == rollout_net(net, "parking_2v", opts, legal=False).states
     assert main([str(tmp_path), "-o", str(tmp_path / "x.json"), "--escape", "2"]) == 2
+    assert not (tmp_path / "x.json").exists()
 
 
 def test_strategies_round_trip(tmp_path):

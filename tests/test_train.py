@@ -314,6 +314,15 @@ def test_checkpoint_and_resume(tmp_path):
     assert buf["_storage"]["_len"] == st["agent_steps"]
     stored = buf["_storage"]["_storage"]["agents.observation"]  # the cell classes (SharedCNN.encode)
     assert stored.dtype == torch.uint8 and tuple(stored.shape[1:]) == (14, 14)  # parking_1v: 14 x 14 cells
+    from cr_torchrl.train import _resume_config
+
+    assert ck["policy"]["meta"]["rollout"] == {"escape": 0.5, "seed": 0}  # what cr-rollout replays
+    assert _resume_config(cfg_of(f"resume={tmp_path}/a"), [])[0].env.eval_escape == 0.5
+    old = tmp_path / "old" / "checkpoints"  # a run from before loop escapes evaluated without them
+    old.mkdir(parents=True)
+    del ck["config"]["env"]["eval_escape"]
+    torch.save(ck, old / "last.pt")
+    assert _resume_config(cfg_of(f"resume={tmp_path}/old"), [])[0].env.eval_escape == 0.0
     second = cli(f"resume={tmp_path}/a", "collector.total_frames=512", f"hydra.run.dir={tmp_path}/b")
     assert second.returncode == 0, second.stderr[-3000:]
     assert "resuming" in second.stdout and "at frame 256" in second.stdout
