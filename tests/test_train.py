@@ -344,7 +344,9 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interrupt_saves_and_resumes(tmp_path, sig, code):
     run = tmp_path / "run"
-    args = [*TINY, "collector.total_frames=10000000", "logger.backend=none", f"hydra.run.dir={run}"]
+    # train.stop=budget: the resumed run must run to its new budget (an early solve must not stop it)
+    args = [*TINY, "collector.total_frames=10000000", "train.stop=budget", "logger.backend=none",
+            f"hydra.run.dir={run}"]
     proc = subprocess.Popen([sys.executable, "-m", "cr_torchrl.train", *args], cwd=REPO, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for(run / "policy.pt", proc)  # written at the first evaluation: the loop is running
