@@ -42,6 +42,7 @@ from cr_opt.budget import Budget, SolverInterrupt
 from cr_opt.collocation import element_lengths, evaluate, horizon, step_element_lengths, u_to_t
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
+from cr_opt.parallel import Outcome, can_fork, cpus, run_tasks
 from cr_opt.result import SIGNALS, CarTrajectory, OptResult, StageRecord
 from cr_opt.stages.joint import (
     JointInit,
@@ -157,6 +158,8 @@ class _Run:
         self.ids = sorted(self.guides)
         self.stage = "bezier"  # the stage under way (set by check)
         self.last_blame: str | None = None  # where the last failed joint solve broke its constraints
+        # worker processes for the pieces that run side by side (OptConfig.workers; 1 where fork is not usable)
+        self.workers = (config.workers or cpus()) if can_fork() else 1
 
     def check(self, stage: str) -> None:
         """Stop here if the budget is spent; ``stage`` is the one a later stop names."""
@@ -552,30 +555,9 @@ def _stages(run: _Run) -> bool:
     seq_clean = False
     if config.sequential and len(ids) > 1:
         seq_clean = _seq_stage(run, Zc, Uc, Ts0, static_pts, static_duals)
-    forms, base = config.joint_forms(), config
-    joint_ok, status = False, "not run"
-    for n, form in enumerate(forms):
-        last = n == len(forms) - 1
-        if form == "obca" and not duals_on:  # the single-car stages left no duals: fit them at the joint start
-            for i in ids:
-                static_duals[i] = _static_ws(run, Zc[i], static_pts[i], i)
-            duals_on = True
-        if n:  # a fallback form starts from the same sets as the first
-            say(f"stage joint: {status} with {forms[n - 1]} blocks; solving it again with {form} blocks from the "
-                f"same start")
-        # every form but the last is watched; the first, where a fallback follows, is capped at
-        # joint_handover_iter iterations (a later one may need more: the free directions took 333 on a lot)
-        cap = base.joint_handover_iter if n == 0 and not last else None
-        config = run.config = replace(
-            base, static_form=form, joint_slow_iteration=None if last and n else base.joint_slow_iteration,
-            max_iter=base.max_iter if cap is None else min(base.max_iter, cap))
-        if last:
-            joint_ok, status = _joint_stage(run, Zc, Uc, Ts0, static_pts, static_duals, sols)
-        else:  # its rounds add blocks of their own: the next form gets copies of the sets as they are now
-            joint_ok, status = _joint_stage(run, {i: Zc[i].copy() for i in ids}, {i: Uc[i].copy() for i in ids},
-                                            Ts0, dict(static_pts), dict(static_duals), sols)
-        if joint_ok:
-            break
+    joint_ok, status, config, static_duals = _joint_forms(run, Zc, Uc, Ts0, static_pts, static_duals, sols,
+                                                          duals_on)
+    run.config = config  # the retries after it keep the last form tried
     if not joint_ok and config.joint_retry and not config.sequential and len(ids) > 1:
         # from the single-car solutions the joint stage failed: start again from trajectories in which each
         # car keeps clear of the cars before it (less overlap, another way into the problem)
@@ -632,6 +614,112 @@ def _block_words(name: str) -> str:
         return f"block {name}"
     what = {"dyn": "dynamics", "front_x": "front-axle squares (x)", "front_y": "front-axle squares (y)"}[m.group(2)]
     return f"car {m.group(1)}'s {what}"
+
+
+def _form_config(base: OptConfig, forms: list[str], n: int) -> OptConfig:
+    """The config of the joint stage in its n-th static form: every form but the last is watched; the first,
+    where a fallback follows, is capped at joint_handover_iter iterations (a later one may need more: the
+    free directions took 333 on a lot)."""
+    last = n == len(forms) - 1
+    cap = base.joint_handover_iter if n == 0 and not last else None
+    return replace(base, static_form=forms[n], joint_slow_iteration=None if last and n else base.joint_slow_iteration,
+                   max_iter=base.max_iter if cap is None else min(base.max_iter, cap))
+
+
+def _form_task(run: _Run, forms: list[str], n: int, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_duals: dict,
+               sols: dict, duals_on: bool, tagged: bool) -> dict:
+    """The joint stage in form n from copies of the start and the block sets. What it adds to ``run`` (records,
+    warnings, problems, its best result) is taken back out and returned, with its outcome and its sets, for
+    ``_joint_forms`` to merge in the order of the sequence. ``tagged``: its progress lines name the form."""
+    ids, base, say = run.ids, run.config, run.say
+    n0, w0, p0 = len(run.records), len(run.warnings), len(run.problems)
+    best0, joint0, blame0 = run.best, run.progressive.get("joint"), run.last_blame
+    pts, duals = dict(static_pts), dict(static_duals)
+    if tagged:
+        run.say = lambda msg: say(f"[{forms[n]}] {msg}")
+    stop = None
+    try:
+        if forms[n] == "obca" and not duals_on:  # the single-car stages left no duals: fit them at the joint start
+            for i in ids:
+                duals[i] = _static_ws(run, Zc[i], pts[i], i)
+        run.config = _form_config(base, forms, n)
+        ok, status = _joint_stage(run, {i: Zc[i].copy() for i in ids}, {i: Uc[i].copy() for i in ids}, Ts0, pts,
+                                  duals, sols)
+    except _Stop as e:
+        ok, status, stop = False, "stopped", (e.reason, e.stage)
+    finally:
+        run.config, run.say = base, say
+    out = {"ok": ok, "status": status, "stop": stop, "records": run.records[n0:], "warnings": run.warnings[w0:],
+           "problems": run.problems[p0:], "best": run.best if run.best is not best0 else None,
+           "last_blame": run.last_blame, "static_pts": pts, "static_duals": duals}
+    del run.records[n0:], run.warnings[w0:], run.problems[p0:]
+    run.best, run.last_blame = best0, blame0
+    if joint0 is None:
+        run.progressive.pop("joint", None)
+    else:
+        run.progressive["joint"] = joint0
+    return out
+
+
+def _joint_forms(run: _Run, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_duals: dict, sols: dict,
+                 duals_on: bool) -> tuple[bool, str, OptConfig, dict]:
+    """The joint stage in each static form in turn (``OptConfig.joint_forms``) until one converges clean,
+    each from the same start. With ``workers`` > 1 the forms run side by side in forked workers, and a form
+    that an earlier one's success makes unneeded is stopped, so the outcome is that of the sequence, sooner.
+    Returns (converged clean, the last status, the config of the last form tried, the static duals that the
+    retries after it start from); the last form tried leaves its block sets in ``static_pts``."""
+    base = run.config
+    forms = base.joint_forms()
+    workers = min(run.workers, len(forms))
+
+    def task(n: int) -> dict:
+        return _form_task(run, forms, n, Zc, Uc, Ts0, static_pts, static_duals, sols, duals_on, workers > 1)
+
+    done: list[tuple[int, Outcome]] = []
+    if workers > 1:
+        run.say(f"stage joint: the static forms {', '.join(forms)} side by side, {workers} at a time; the first "
+                f"of them in this order that converges clean is kept")
+        done = list(enumerate(run_tasks([lambda n=n: task(n) for n in range(len(forms))], workers, run.budget,
+                                        accept=lambda r: r["ok"])))
+    else:
+        for n in range(len(forms)):
+            if n:
+                run.say(f"stage joint: {done[-1][1].value['status']} with {forms[n - 1]} blocks; solving it again "
+                        f"with {forms[n]} blocks from the same start")
+            done.append((n, Outcome("ok", task(n))))
+            if done[-1][1].value["ok"] or done[-1][1].value["stop"]:
+                break
+    run.stage = "joint"
+    ok, status, last = False, "not run", None
+    for n, o in done:
+        if o.kind == "dropped" and o.seconds > 0:
+            run.say(f"stage joint: the {forms[n]} blocks' solve was stopped after {o.seconds:.1f} s: an earlier "
+                    f"form converged clean")
+    for n, o in done:  # in the order of the sequence, up to the form kept (or the one the budget stopped)
+        if o.kind == "dropped":
+            continue
+        if o.kind == "killed":
+            raise _Stop(run.budget.reason or "timeout", "joint")
+        if o.kind == "raised":
+            raise o.value
+        r, last = o.value, n
+        run.records.extend(r["records"])
+        run.warnings.extend(r["warnings"])
+        run.problems.extend(r["problems"])
+        if r["best"] is not None:
+            run.best = r["best"]
+            if r["best"][0] == "joint":
+                run.progressive["joint"] = r["best"][1]
+        run.last_blame = r["last_blame"]
+        ok, status = r["ok"], r["status"]
+        if r["stop"]:
+            raise _Stop(*r["stop"])
+        if ok:
+            break
+    if last is None:
+        return False, status, base, static_duals
+    static_pts.update(done[last][1].value["static_pts"])
+    return ok, status, _form_config(base, forms, last), done[last][1].value["static_duals"]
 
 
 def _seq_stage(run: _Run, Z: dict, U: dict, Ts0: float, static_pts: dict, static_duals: dict) -> bool:

@@ -31,6 +31,14 @@ VIOLATED = 1e-6  # a constraint block violated by more than this at a solve's en
 DEADLINE_SAFETY = 2.0  # a watched solve stops when less time is left than this many of its slowest recent iterations
 KILL_GRACE = 2.0  # s an isolated solve gets to return its iterate after a stop, before it is killed
 _BUDGET: ContextVar[Budget | None] = ContextVar("cr_opt_budget", default=None)
+_IN_WORKER = [False]  # this process is a cr_opt.parallel worker: its problems are never isolated again
+
+
+def in_worker(flag: bool | None = None) -> bool:
+    """Whether this process is a ``cr_opt.parallel`` worker (set it with ``flag``)."""
+    if flag is not None:
+        _IN_WORKER[0] = bool(flag)
+    return _IN_WORKER[0]
 # f, g and the bound multipliers as IPOPT returns them (lam_x = z_U - z_L), not recomputed by CasADi: that
 # needs its "nlp_grad" function, a reverse sweep of the whole problem at every nlpsol (on a 9k-variable joint
 # problem 0.93 s of nlpsol's 0.93 s; 0.07 s without it)
@@ -387,7 +395,7 @@ class Problem:
     def isolated(self) -> bool:
         """Whether this solve runs in a child process (see ``OptConfig.isolate_above``)."""
         b = self.budget
-        return (b is not None and math.isfinite(b.deadline) and self.isolate_above is not None
+        return (b is not None and math.isfinite(b.deadline) and self.isolate_above is not None and not _IN_WORKER[0]
                 and len(self.x0) > self.isolate_above and hasattr(os, "fork")
                 and threading.current_thread() is threading.main_thread())
 
