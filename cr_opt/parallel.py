@@ -19,6 +19,7 @@ import os
 import pickle
 import select
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable
@@ -49,31 +50,70 @@ def can_fork() -> bool:
 @dataclass
 class Outcome:
     """A task's end: ``kind`` "ok" (``value`` its answer), "raised" (``value`` the exception), "killed" (no
-    answer after a stop) or "dropped" (stopped, or never started, because an earlier task was accepted)."""
+    answer in time after the budget's stop, or not started after it) or "dropped" (stopped, or never started,
+    because an earlier task was accepted)."""
 
     kind: str
     value: Any = None
     seconds: float = 0.0
 
 
-def _child(task: Callable[[], Any], budget: Budget, wfd: int) -> None:
-    """Run ``task`` in this forked child and write its outcome to ``wfd``; never returns."""
+_SEND: list[int | None] = [None]  # in a worker whose parent takes its messages: the pipe to the parent
+_STOPS = {signal.SIGINT, signal.SIGTERM, signal.SIGALRM}
+
+
+def _frame(kind: bytes, payload: bytes) -> bytes:
+    return kind + struct.pack("<Q", len(payload)) + payload
+
+
+def _send(data: bytes) -> None:
+    """Write ``data`` whole to the parent: the stop signals wait meanwhile, so a handler that raises cannot
+    leave half a frame in the pipe."""
+    fd = _SEND[0]
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOPS)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def relayed(say: Callable[[str], None]) -> Callable[[str], None]:
+    """``say``, which inside a worker hands each message to the parent's ``messages`` (see ``run_tasks``)
+    instead, so progress from the workers reaches the parent's own printer or list."""
+
+    def relay(msg: str) -> None:
+        if _SEND[0] is None:
+            say(msg)
+        else:
+            _send(_frame(b"M", str(msg).encode()))
+
+    return relay
+
+
+def _child(task: Callable[[], Any], budget: Budget, wfd: int, relay: bool) -> None:
+    """Run ``task`` in this forked child and write its messages (with ``relay``) and its outcome to ``wfd``;
+    never returns."""
     code = 1
     try:
         nlp_mod.in_worker(True)
+        _SEND[0] = wfd if relay else None
         try:
-            with interrupt_on_signals(budget), budget.alarm():
+            # as in the solve that forked it (whose loop here only sets the flag): a stop raises, in the modelling too
+            with interrupt_on_signals(budget), budget.alarm(), budget.solver_call():
                 out = ("ok", task())
         except BaseException as e:  # noqa: BLE001 - every failure goes back to the parent
             out = ("raised", e)
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGALRM):  # the answer is written whole
+        for sig in _STOPS:  # the answer is written whole
             signal.signal(sig, signal.SIG_IGN)
         try:
             data = pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL)
         except Exception as e:  # noqa: BLE001 - an unpicklable answer is an error of its own
             data = pickle.dumps(("raised", RuntimeError(f"the worker's answer cannot be sent: {e}")))
-        with os.fdopen(wfd, "wb") as pipe:
-            pipe.write(data)
+        _SEND[0] = wfd
+        _send(_frame(b"R", data))
+        os.close(wfd)
         code = 0
     finally:
         sys.stdout.flush()
@@ -82,13 +122,16 @@ def _child(task: Callable[[], Any], budget: Budget, wfd: int) -> None:
 
 
 def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
-              accept: Callable[[Any], bool] | None = None) -> list[Outcome]:
+              accept: Callable[[Any], bool] | None = None,
+              messages: Callable[[str], None] | None = None) -> list[Outcome]:
     """Run ``tasks`` in forked children, at most ``workers`` at once, started in order; one Outcome per task.
-    With ``accept`` (see the module's text) the tasks after the first accepted one are dropped."""
+    With ``accept`` (see the module's text) the tasks after the first accepted one are dropped. With
+    ``messages``, what a task says through a :func:`relayed` function is passed to it here, as it comes."""
     n = len(tasks)
     out: list[Outcome | None] = [None] * n
-    running: dict[int, tuple[int, Any, list[bytes], float]] = {}  # task -> (pid, pipe, chunks, start)
-    state = {"next": 0, "won": n, "stop_seen": None}  # the next task to start, the first accepted one
+    running: dict[int, tuple[int, Any, bytearray, float]] = {}  # task -> (pid, pipe, unread bytes, start)
+    answers: dict[int, bytes] = {}
+    state = {"next": 0, "won": n, "stop_seen": None, "forwarded": False}  # the next task, the first accepted
 
     def start(k: int) -> None:
         sys.stdout.flush()
@@ -97,9 +140,9 @@ def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
         pid = os.fork()
         if pid == 0:
             os.close(rfd)
-            _child(tasks[k], budget, wfd)
+            _child(tasks[k], budget, wfd, messages is not None)
         os.close(wfd)
-        running[k] = (pid, os.fdopen(rfd, "rb", buffering=0), [], time.monotonic())
+        running[k] = (pid, os.fdopen(rfd, "rb", buffering=0), bytearray(), time.monotonic())
 
     def end(k: int, kind: str | None = None) -> None:
         """Reap task k's child; with ``kind``, kill it first and record that outcome."""
@@ -115,15 +158,30 @@ def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
 
     def receive(k: int) -> None:
         chunk = running[k][1].read(1 << 20)
+        buf = running[k][2]
+        buf += chunk
+        while len(buf) >= 9:  # whole frames: a message, or the answer
+            size = struct.unpack("<Q", buf[1:9])[0]
+            if len(buf) < 9 + size:
+                break
+            kind, payload = bytes(buf[:1]), bytes(buf[9:9 + size])
+            del buf[:9 + size]
+            if kind == b"R":
+                answers[k] = payload
+            elif messages is not None:
+                messages(payload.decode(errors="replace"))
         if chunk:
-            running[k][2].append(chunk)
             return
-        data, t0 = b"".join(running[k][2]), running[k][3]
+        t0 = running[k][3]
         end(k)
+        data = answers.pop(k, None)
         try:
+            if data is None:
+                raise EOFError("no answer")
             kind, value = pickle.loads(data)
         except Exception as e:  # noqa: BLE001 - the child died without a whole answer
-            kind, value = "raised", RuntimeError(f"the worker process ended without an answer ({e})")
+            kind, value = "raised", RuntimeError(f"the worker's answer cannot be read ({type(e).__name__}: {e})"
+                                                 if data is not None else "the worker process ended without an answer")
         out[k] = Outcome(kind, value, time.monotonic() - t0)
         if kind == "ok" and accept is not None and k < state["won"] and accept(value):
             state["won"] = k
@@ -131,7 +189,7 @@ def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
     def loop() -> None:
         while True:
             won = state["won"]
-            while state["next"] < won and len(running) < max(1, workers):
+            while state["next"] < won and len(running) < max(1, workers) and not budget.reason:
                 start(state["next"])
                 state["next"] += 1
             for k in [k for k in running if k > won]:  # an earlier task was accepted: this one cannot win
@@ -143,9 +201,10 @@ def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
             now = time.monotonic()
             if budget.reason and state["stop_seen"] is None:
                 state["stop_seen"] = now
-                if budget.interrupted:  # a signal the parent got; a deadline each child sees for itself
-                    for pid, *_ in running.values():
-                        os.kill(pid, signal.SIGTERM)
+            if budget.interrupted and not state["forwarded"]:  # a signal the parent got (a deadline each child
+                state["forwarded"] = True  # sees for itself)
+                for pid, *_ in running.values():
+                    os.kill(pid, signal.SIGTERM)
             if state["stop_seen"] is not None and now - state["stop_seen"] > KILL_GRACE:
                 for k in list(running):
                     end(k, "killed")
@@ -160,7 +219,7 @@ def run_tasks(tasks: list[Callable[[], Any]], workers: int, budget: Budget,
     finally:
         for k in list(running):  # dropped, or an exception here (e.g. KeyboardInterrupt): no orphan left
             end(k, "dropped" if state["won"] < k else "killed")
-    return [o if o is not None else Outcome("dropped") for o in out]
+    return [o if o is not None else Outcome("dropped" if state["won"] < k else "killed") for k, o in enumerate(out)]
 
 
-__all__ = ["KILL_GRACE", "Outcome", "can_fork", "cpus", "run_tasks"]
+__all__ = ["KILL_GRACE", "Outcome", "can_fork", "cpus", "relayed", "run_tasks"]

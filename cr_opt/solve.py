@@ -42,7 +42,7 @@ from cr_opt.budget import Budget, SolverInterrupt
 from cr_opt.collocation import element_lengths, evaluate, horizon, step_element_lengths, u_to_t
 from cr_opt.config import OptConfig
 from cr_opt.guide import CarGuide, car_guide
-from cr_opt.parallel import Outcome, can_fork, cpus, run_tasks
+from cr_opt.parallel import Outcome, can_fork, cpus, relayed, run_tasks
 from cr_opt.result import SIGNALS, CarTrajectory, OptResult, StageRecord
 from cr_opt.stages.joint import (
     JointInit,
@@ -126,6 +126,9 @@ class _Stop(Exception):
         super().__init__(f"{reason}:{stage}")
         self.reason, self.stage = reason, stage
 
+    def __reduce__(self):
+        return type(self), (self.reason, self.stage)
+
 
 class _Failed(Exception):
     """The solve cannot succeed: ``stage`` failed for a reason named in the run's problems."""
@@ -139,7 +142,9 @@ class _Run:
     """The state of one solve: stage records, the progressive trajectories, the best result so far."""
 
     def __init__(self, strategies: Strategies, config: OptConfig, say: Progress, budget: Budget):
-        self.strategies, self.config, self.say, self.budget = strategies, config, say, budget
+        self.strategies, self.config, self.budget = strategies, config, budget
+        self.printer = say  # the caller's progress function; ``say`` hands a worker's lines to it (relayed)
+        self.say = relayed(say)
         self.scenario = strategies.scenario
         self.records: list[StageRecord] = []
         self.progressive: dict[str, dict[int, CarTrajectory]] = {}
@@ -246,6 +251,8 @@ def _stages(run: _Run) -> bool:
     run.best = ("bezier", dict(progressive["bezier"]), config.Ts_bar)
 
     car_cfg = {i: config for i in ids}  # per car: the config of its single-car stages (its fixed Ts)
+    static_pts: dict[int, Points] = {}  # per car: its static block points and their duals (from stage 3 on)
+    static_duals: dict[int, StaticDuals | None] = {}
     per_step = config.step_time == "per_step"
     # per car: how long each of its grid steps lasts in its latest single-car solve (free in the OBCA stage
     # with per-step times; else its Ts_bar)
@@ -268,7 +275,7 @@ def _stages(run: _Run) -> bool:
             record(name, sol, i, Ts=cfg.Ts_bar, **extra, **clock_extra(i, sol, cfg))
             return refine(i, sol, cfg) if refine is not None and sol.success else sol
 
-        for i in ids:
+        def one_car(i: int) -> None:
             run.check(name)
             sol = attempt(i, car_cfg[i])
             if not sol.success and blame_first is not None:
@@ -286,9 +293,20 @@ def _stages(run: _Run) -> bool:
                     break
             Z[i], U[i], sols[i] = sol.values[f"c{i}Z"], sol.values[f"c{i}U"], sol
             car_T[i] = steps_of(i, sol, car_cfg[i])
-            ok &= sol.success
             progressive[name][i] = resample(i, Z[i], U[i], car_elements(guides[i], config, car_T[i]), config,
                                             output_dt(config, car_T[i]) if car_T[i].size else None)
+
+        if run.workers > 1 and len(ids) > 1:  # the cars side by side, merged in id order (the sequence's)
+            run.check(name)
+            answers = run_tasks([lambda i=i: _car_task(run, one_car, i, Z, U, sols, car_cfg, car_T,
+                                                       progressive[name], static_pts, static_duals)
+                                 for i in ids], min(run.workers, len(ids)), run.budget, messages=run.printer)
+            for i, o in zip(ids, answers):
+                _merge_car(run, o, i, Z, U, sols, car_cfg, car_T, progressive[name], static_pts, static_duals)
+        else:
+            for i in ids:
+                one_car(i)
+        ok = all(sols[i].success for i in ids)
         return Z, U, sols, ok
 
     def clock_extra(i: int, sol: Solution, cfg: OptConfig) -> dict:
@@ -343,8 +361,6 @@ def _stages(run: _Run) -> bool:
     def car_refit(duals, changed: Points, Z: np.ndarray, i: int, points: Points) -> StaticDuals | None:
         return _refit(run, duals, changed, Z, i, points) if duals_on else None
 
-    static_pts: dict[int, Points] = {}
-    static_duals: dict[int, StaticDuals | None] = {}
     for i in ids:
         run.check("hobca_dual")
         static_pts[i] = _static_points(scenario, Zg[i], config)
@@ -616,6 +632,51 @@ def _block_words(name: str) -> str:
     return f"car {m.group(1)}'s {what}"
 
 
+def _car_task(run: _Run, one_car: Callable[[int], None], i: int, *state: dict) -> dict:
+    """``one_car(i)`` in a worker: car i's entries of the per-car ``state`` dicts afterwards, and what it added to
+    ``run``, for ``_merge_car``; a stop or a failure is returned, not raised."""
+    n0, w0, p0, blamed0 = len(run.records), len(run.warnings), len(run.problems), set(run.blamed)
+    end = None
+    try:
+        one_car(i)
+    except _Stop as e:
+        end = ("stop", e.reason, e.stage)
+    except _Failed as e:
+        end = ("failed", e.stage)
+    return {"end": end, "state": [d.get(i, _ABSENT) for d in state], "records": run.records[n0:],
+            "warnings": run.warnings[w0:], "problems": run.problems[p0:], "blamed": run.blamed - blamed0,
+            "stitched": run.stitched.get(i, _ABSENT), "chained": run.chained.get(i, _ABSENT)}
+
+
+_ABSENT = "<absent>"  # a per-car entry that the worker's car did not have
+
+
+def _merge_car(run: _Run, o: Outcome, i: int, *state: dict) -> None:
+    """Car i's worker outcome into ``run`` and the per-car ``state`` dicts (as ``_car_task`` lists them); a stop
+    or a failure in it is raised here, after what the car added is merged, as the sequence would have."""
+    if o.kind == "killed":
+        raise _Stop(run.budget.reason or "timeout", run.stage)
+    if o.kind != "ok":
+        raise o.value
+    r = o.value
+    for d, v in zip(state, r["state"]):
+        if not (isinstance(v, str) and v == _ABSENT):
+            d[i] = v
+    for key in ("stitched", "chained"):
+        v = r[key]
+        if not (isinstance(v, str) and v == _ABSENT):
+            getattr(run, key)[i] = v
+    run.records.extend(r["records"])
+    run.warnings.extend(r["warnings"])
+    run.problems.extend(r["problems"])
+    run.blamed |= r["blamed"]
+    if r["end"] is not None:
+        if r["end"][0] == "stop":
+            raise _Stop(r["end"][1], r["end"][2])
+        raise _Failed(r["end"][1])
+
+
+
 def _form_config(base: OptConfig, forms: list[str], n: int) -> OptConfig:
     """The config of the joint stage in its n-th static form: every form but the last is watched; the first,
     where a fallback follows, is capped at joint_handover_iter iterations (a later one may need more: the
@@ -672,6 +733,10 @@ def _joint_forms(run: _Run, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_du
     forms = base.joint_forms()
     workers = min(run.workers, len(forms))
 
+    def fallback_line(n: int, status: str) -> str:
+        return (f"stage joint: {status} with {forms[n]} blocks; {'solving' if workers == 1 else 'solved beside it'} "
+                f"again with {forms[n + 1]} blocks from the same start")
+
     def task(n: int) -> dict:
         return _form_task(run, forms, n, Zc, Uc, Ts0, static_pts, static_duals, sols, duals_on, workers > 1)
 
@@ -680,13 +745,12 @@ def _joint_forms(run: _Run, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_du
         run.say(f"stage joint: the static forms {', '.join(forms)} side by side, {workers} at a time; the first "
                 f"of them in this order that converges clean is kept")
         done = list(enumerate(run_tasks([lambda n=n: task(n) for n in range(len(forms))], workers, run.budget,
-                                        accept=lambda r: r["ok"])))
+                                        accept=lambda r: r["ok"], messages=run.printer)))
     else:
         for n in range(len(forms)):
-            if n:
-                run.say(f"stage joint: {done[-1][1].value['status']} with {forms[n - 1]} blocks; solving it again "
-                        f"with {forms[n]} blocks from the same start")
             done.append((n, Outcome("ok", task(n))))
+            if not (done[-1][1].value["ok"] or done[-1][1].value["stop"]) and n + 1 < len(forms):
+                run.say(fallback_line(n, done[-1][1].value["status"]))
             if done[-1][1].value["ok"] or done[-1][1].value["stop"]:
                 break
     run.stage = "joint"
@@ -716,6 +780,8 @@ def _joint_forms(run: _Run, Zc: dict, Uc: dict, Ts0, static_pts: dict, static_du
             raise _Stop(*r["stop"])
         if ok:
             break
+        if workers > 1 and n + 1 < len(forms):
+            run.say(fallback_line(n, status))
     if last is None:
         return False, status, base, static_duals
     static_pts.update(done[last][1].value["static_pts"])

@@ -1,6 +1,8 @@
 """Half-plane static blocks (``static_form: halfplane | halfplane_fixed``): the geometry they rest on, and
 joint solves with them."""
 
+import re
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -165,7 +167,7 @@ def test_a_joint_stage_that_fails_with_halfplanes_is_solved_again_with_the_fallb
     assert not joint[0].success and joint[1].success
     assert not any(st.name == "seq" for st in r.stages)  # the fallback came before the sequential retry
     assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
-    assert any("solving it again with obca blocks" in m for m in lines)
+    assert any("again with obca blocks from the same start" in m for m in lines)
 
     r = solve(s, OptConfig(**base, static_fallback=None))  # no fallback: the sequential retry, half-planes
     joint = [st for st in r.stages if st.name == "joint"]
@@ -185,15 +187,16 @@ def test_fallback_forms_are_tried_in_turn_each_from_the_same_start(monkeypatch):
     starts = []  # both half-plane forms fail
     monkeypatch.setattr(S, "build_joint", _halfplanes_failing(S.build_joint, starts))
     lines: list[str] = []
-    cfg = OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed",
+    cfg = OptConfig(degree=3, elements_per_step=2, static_form="halfplane_fixed", workers=1,  # `starts` is here
                     static_fallback=["halfplane", "obca"], joint_slow_iteration=100.0)
     r = solve(s, cfg, progress=lines.append)
     joint = [st for st in r.stages if st.name == "joint"]
     assert [st.extra["static_form"] for st in joint] == ["halfplane_fixed", "halfplane", "obca"]
     assert not joint[0].success and not joint[1].success and joint[2].success
     assert r.status == "solved" and r.stage == "joint" and r.verification["passed"]
-    assert any("with halfplane_fixed blocks; solving it again with halfplane blocks" in m for m in lines)
-    assert any("with halfplane blocks; solving it again with obca blocks" in m for m in lines)
+    assert any(re.search("with halfplane_fixed blocks; (solving|solved beside it) again with halfplane blocks", m)
+               for m in lines)
+    assert any(re.search("with halfplane blocks; (solving|solved beside it) again with obca blocks", m) for m in lines)
     # every form starts from the same trajectories; all but the last are watched
     for _, Z, _ in starts[1:]:
         assert all(np.array_equal(Z[i], starts[0][1][i]) for i in Z)

@@ -17,6 +17,9 @@ from cr_opt.solve import solve
 from cr_opt.strategies import load_strategies
 
 CFG = dict(degree=3, elements_per_step=2, step_time="shared")  # the paper's one Ts; per-step below
+# one process: a test whose hooks record calls, or whose fake clock moves, sees only what runs in it (workers
+# would run the cars and the joint forms in forked copies; tests/test_parallel_solve.py compares the two)
+SEQ = dict(workers=1)
 
 
 def _clearance_static(scenario, tr, stride=1):
@@ -120,7 +123,7 @@ def test_the_time_limit_stops_the_solve_with_its_best_so_far():
         if msg.startswith("stage obca car 0"):
             clock["t"] = 11.0
 
-    r = solve(s, OptConfig(**CFG), progress=progress, budget=budget)
+    r = solve(s, OptConfig(**CFG, **SEQ), progress=progress, budget=budget)
     assert r.status == "timeout:obca" and not r.solved
     assert r.stage == "guided" and set(r.trajectories) == {0, 1}  # the last stage every car passed
     assert r.verification is not None  # the best trajectories are still verified
@@ -448,7 +451,7 @@ def test_a_last_re_solve_left_inside_an_obstacle_fails_the_try_and_the_car_is_re
     monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
     monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG))
+    r = solve(s, OptConfig(**CFG, **SEQ))
     recs = [rec for rec in r.stages if rec.name == "obca"]
     cut = [k for k, rec in enumerate(recs) if rec.status == solve_mod.INSIDE_OBSTACLE]
     assert cuts and len(cut) == 1
@@ -464,7 +467,7 @@ def test_without_the_cut_limit_the_last_re_solve_is_not_checked(monkeypatch):
 
     monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obca_cut_limit=None))
+    r = solve(s, OptConfig(**CFG, **SEQ, obca_cut_limit=None))
     refined = [rec for rec in r.stages if rec.name == "obca" and rec.extra.get("refine")]
     assert refined and not any("end_clearance" in rec.extra for rec in refined)
 
@@ -484,7 +487,7 @@ def test_the_exact_check_re_solve_is_capped_and_a_capped_one_restarts_from_the_s
     monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
     monkeypatch.setattr(solve_mod, "build_obca", build)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2, obca_refine_restart=True))
+    r = solve(s, OptConfig(**CFG, **SEQ, obca_refine_max_iter=2, obca_refine_restart=True))
     recs = [rec for rec in r.stages if rec.name == "obca"]
     first = [k for k, rec in enumerate(recs) if rec.extra.get("refine") and not rec.extra.get("restart")][0]
     assert recs[first].status == "Maximum_Iterations_Exceeded" and recs[first].iterations == 2
@@ -498,7 +501,7 @@ def test_without_the_restart_a_failed_exact_check_re_solve_fails_the_try_and_the
 
     monkeypatch.setattr(solve_mod, "static_selection", _nothing_first(solve_mod.static_selection))
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obca_refine_max_iter=2, obca_refine_restart=False))
+    r = solve(s, OptConfig(**CFG, **SEQ, obca_refine_max_iter=2, obca_refine_restart=False))
     recs = [rec for rec in r.stages if rec.name == "obca"]
     first = [k for k, rec in enumerate(recs) if rec.extra.get("refine")][0]
     assert recs[first].status == "Maximum_Iterations_Exceeded"
@@ -533,7 +536,7 @@ def test_a_car_whose_obca_solve_fails_is_retried_with_the_obstacles_along_its_st
     monkeypatch.setattr(solve_mod, "static_selection", nothing_first)
     monkeypatch.setattr(solve_mod, "build_obca", build)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    cfg = OptConfig(**CFG, step_check=None)
+    cfg = OptConfig(**CFG, **SEQ, step_check=None)
     r = solve(s, cfg)
     car1 = [(Ts, pts) for vid, Ts, pts in builds if vid == 1]
     assert car1[0][1] == {} and car1[1][0] > car1[0][0]  # the first solve had no blocks; the retry longer steps
@@ -585,7 +588,7 @@ def test_a_failed_exact_check_re_solve_starts_over_from_the_start_path(monkeypat
     monkeypatch.setattr(solve_mod, "build_obca", build)
     monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, obca_refine_restart=True))
+    r = solve(s, OptConfig(**CFG, **SEQ, obstacle_corridor=None, obca_refine_restart=True))
     assert failed
     car = failed[0]
     recs = [rec for rec in r.stages if rec.name == "obca" and rec.vehicle == car]
@@ -635,7 +638,7 @@ def test_a_restart_whose_own_exact_check_fails_fails_the_car(monkeypatch):
     monkeypatch.setattr(solve_mod, "build_obca", build)
     monkeypatch.setattr(solve_mod, "dense_check", check)
     s = load_strategies(DATA / "opt_2v_conflict.json")
-    r = solve(s, OptConfig(**CFG, obstacle_corridor=None, step_check=None, obca_retry=False,
+    r = solve(s, OptConfig(**CFG, **SEQ, obstacle_corridor=None, step_check=None, obca_retry=False,
                            obca_refine_restart=True))
     assert target
     car = target[0]
