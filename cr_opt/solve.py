@@ -13,6 +13,9 @@ it is tried again from the sequential stage, in
 which each car in turn keeps clear of the cars solved before it. A stage that fails is recorded and the
 next stage still starts from its iterate.
 
+With ``OptConfig.workers`` > 1 the cars' single-car stages and the joint stage's static forms run side by side
+in forked workers (``cr_opt.parallel``), merged in the sequence's order, so the result is the sequence's.
+
 The result is finished: ``status`` is "solved" when the joint solve converged and its exact check is clean
 (or, where the joint stage failed, when the sequential stage's trajectories are clean: the result then
 comes from that stage, at the common step time, with a warning); "failed:<stage>" names the stage whose
