@@ -8,7 +8,9 @@ plan, since a lot is kept only if the grid planner finds one). Every lot, and pa
 planned with the ``cr-plan`` defaults and solved with the ``cr-opt`` defaults (plus ``--set``), in this one
 process, one after another, so the times are side by side. The whole-solve time is ``solve()``'s wall time
 (all stages and the verification; not the figures). The table has one row per lot; the summary gives the
-success rate and the median, p90 and maximum of the whole-solve time as ratios to parking_4v's.
+success rate and the median, p90 and maximum of the whole-solve time as ratios to parking_4v's. A stage's
+seconds and iterations add up its solves; with ``workers`` some of them ran side by side (the cars, the joint
+stage's raced forms), so a stage's seconds can exceed the whole solve's.
 
 Targets (issue 10): every lot solved and verified; median ratio <= 1.5, maximum <= 3; parking_4v itself no
 slower than before (about 15 s on a quiet machine). Tune on one seed, report on a fresh one.
