@@ -37,7 +37,9 @@ def dump(strategies_file: str, out: Path, stage: str, overrides: list[str]) -> l
     """Solve and write each problem of ``stage`` to out/<stage>_<k>.pkl; returns the files written."""
     from cr_opt.solve import solve
 
-    cfg = OptConfig.from_dict({**_pairs(overrides, "--set"), "isolate_above": None, "time_limit": None})
+    # one process: the hooks below see the problems built here, and number the dumps in order
+    cfg = OptConfig.from_dict({**_pairs(overrides, "--set"), "isolate_above": None, "time_limit": None,
+                               "workers": 1})
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     real_build, real_solve = nlp_mod.NLP.build, nlp_mod.Problem.solve

@@ -118,7 +118,8 @@ def test_block_derivatives_on_every_stage_of_a_two_car_solve(fixture, monkeypatc
         return real(name, plugin, problem, opts)
 
     monkeypatch.setattr(nlp_mod.ca, "nlpsol", spy)
-    res = solve(load_strategies(DATA / fixture), OptConfig(degree=3, elements_per_step=2))
+    # one process: the spy records the nlpsol calls made here (workers would make them in forked copies)
+    res = solve(load_strategies(DATA / fixture), OptConfig(degree=3, elements_per_step=2, workers=1))
     assert res.status == "solved"
     assert {"guided", "hobca", "obca", "joint"} <= set(seen)
     rng = np.random.default_rng(1)
@@ -137,7 +138,7 @@ def test_a_limited_memory_hessian_in_the_joint_stage_only(monkeypatch):
         return real(name, plugin, problem, opts)
 
     monkeypatch.setattr(nlp_mod.ca, "nlpsol", spy)
-    cfg = OptConfig(degree=3, elements_per_step=2, joint_hessian="limited-memory")
+    cfg = OptConfig(degree=3, elements_per_step=2, joint_hessian="limited-memory", workers=1)  # the spy is here
     res = solve(load_strategies(DATA / "opt_2v_conflict.json"), cfg)
     assert res.status == "solved" and res.verified, res.verification["problems"]
     assert seen["joint"]["ipopt.hessian_approximation"] == "limited-memory" and "hess_lag" not in seen["joint"]
