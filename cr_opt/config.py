@@ -206,9 +206,10 @@ class OptConfig:
     # joint problems of 5k and 15k variables took 3.8-4.1 s an iteration (MUMPS's workspace grown 256-fold) and the
     # 15k one ended a solve 64 s past its limit (it was 20k). A fork costs a few ms, so small problems stay in-process
     isolate_above: int | None = 2_000
-    # worker processes for the pieces of a solve that can run side by side: the joint stage's static forms are
-    # raced (cr_opt.parallel), the first of them in static_fallback's order that converges clean kept, so the
-    # result is the sequence's (None: every CPU this process may use; 1: one process, the forms in turn)
+    # worker processes for the pieces of a solve that can run side by side (cr_opt.parallel): the cars' single-car
+    # stages, merged in car order, and the joint stage's static forms, raced, the first of them in static_fallback's
+    # order that converges clean kept; so the result is the sequence's (None: every CPU this process may use; 1: one
+    # process). Tuning lots, paired: 0.58-0.89x the one-process time (README, "Side by side on the machine's cores")
     workers: int | None = None
     print_level: int = 0
     ipopt: dict[str, Any] = field(default_factory=dict)  # extra IPOPT options, e.g. {mumps_pivtol: 1e-4}

@@ -29,7 +29,7 @@ from typing import Any
 from cr_opt.budget import Budget, interrupt_on_signals
 from cr_opt.stages import nlp as nlp_mod
 
-KILL_GRACE = 2.0  # s a child gets to answer after a stop before it is killed
+KILL_GRACE = nlp_mod.KILL_GRACE  # s a child gets to answer after a stop before it is killed (as an isolated solve)
 
 
 def cpus() -> int:

@@ -60,7 +60,7 @@ interval_split: false     # an interval no shared direction clears at a warm sta
 dense_check_points: 10    # samples per finite element in the exact check
 dt: 0.05                  # s, resample step of the output trajectories
 time_limit: 300.0         # s for the whole solve (null: none); at the limit it stops and keeps its best
-workers: null             # processes for the pieces run side by side (the joint stage's static forms, raced); null = every CPU, 1 = one process
+workers: null             # processes for the pieces run side by side (the cars' single-car stages; the joint stage's static forms, raced); null = every CPU, 1 = one process
 isolate_above: 2000       # problems with more variables: IPOPT in a child process, killed just after the time limit (0 = all); null = never
 print_level: 0            # IPOPT print level
 ipopt: {}                 # extra IPOPT options, e.g. {mumps_pivtol: 1.0e-4}

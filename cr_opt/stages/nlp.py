@@ -39,6 +39,8 @@ def in_worker(flag: bool | None = None) -> bool:
     if flag is not None:
         _IN_WORKER[0] = bool(flag)
     return _IN_WORKER[0]
+
+
 # f, g and the bound multipliers as IPOPT returns them (lam_x = z_U - z_L), not recomputed by CasADi: that
 # needs its "nlp_grad" function, a reverse sweep of the whole problem at every nlpsol (on a 9k-variable joint
 # problem 0.93 s of nlpsol's 0.93 s; 0.07 s without it)
